@@ -1,0 +1,61 @@
+"""``etmvs depth``: depth maps for a scene in the MVSNet layout."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from etmvs_cli.cli.app import app
+from etmvs_cli.cli.common import console, fail, parse_float_list, parse_int_list, progress_bar, reports_errors
+
+
+@app.command()
+@reports_errors
+def depth(
+    scene: Path = typer.Argument(..., help="Scene folder in the MVSNet layout: images/, cams/, pair.txt."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output folder (depth_est/, confidence/, cams/, images/, preview/, pair.txt)."),
+    weights: Path = typer.Option(None, "--weights", "-w", help="ET-MVSNet checkpoint (the authors' format or ours). Default: the bundled weights."),
+    num_views: int = typer.Option(5, "--num-views", "-n", help="Views per estimate: the reference plus the first N-1 sources of pair.txt (5 for DTU, 11 for Tanks and Temples)."),
+    max_width: int = typer.Option(1152, "--max-width", help="Largest network input width; images are scaled down to fit, then cut to a multiple of 64."),
+    max_height: int = typer.Option(864, "--max-height", help="Largest network input height (see --max-width)."),
+    views: str = typer.Option(None, "--views", help="Comma-separated reference view ids to process, e.g. 0,3,7. Default: every view of pair.txt."),
+    device: str = typer.Option("auto", "--device", help="auto (CUDA when available), cpu or cuda."),
+    interval_scale: float = typer.Option(1.06, "--interval-scale", help="Factor on the cam file's depth interval (the DTU preset uses 1.06)."),
+    ndepths: str = typer.Option("8,8,4,4", "--ndepths", help="Depth hypotheses per cascade stage, coarsest first."),
+    depth_ratios: str = typer.Option("0.5,0.5,0.5,0.5", "--depth-ratios", help="Per-stage factor on the previous stage's hypothesis spacing that sets the next search range."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Recompute views whose outputs already exist (default: skip them, so an interrupted run resumes)."),
+) -> None:
+    """Estimate a depth and a confidence map for every view of an MVSNet-layout scene."""
+    from etmvs_cli.depth import DepthOptions, run_depth
+
+    ndepth_values = parse_int_list(ndepths, "--ndepths") or []
+    options = DepthOptions(
+        weights=weights,
+        num_views=num_views,
+        max_width=max_width,
+        max_height=max_height,
+        views=parse_int_list(views, "--views"),
+        device=device,
+        interval_scale=interval_scale,
+        ndepths=tuple(ndepth_values),
+        depth_ratios=tuple(parse_float_list(depth_ratios, "--depth-ratios")),
+        overwrite=overwrite,
+    )
+    if options.views == []:
+        fail("--views: no view id given")
+    with progress_bar() as progress:
+        task = progress.add_task("depth", total=None)
+        skipped = []
+
+        def on_start(total: int) -> None:
+            progress.update(task, total=total)
+
+        def on_view(view: int, was_skipped: bool) -> None:
+            if was_skipped:
+                skipped.append(view)
+            progress.advance(task)
+
+        written = run_depth(scene, out, options, on_view=on_view, on_start=on_start)
+    note = f" ({len(skipped)} already done, skipped; --overwrite recomputes them)" if skipped else ""
+    console.print(f"[green]depth[/]: {len(written)} view(s) written to {out}{note}")

@@ -1,0 +1,86 @@
+"""Camera bookkeeping shared by inference and training: resizing, per-stage projections, depth range.
+
+Every function here follows the reference implementation's arithmetic (float32 where it used
+float32), because the depth maps of published checkpoints depend on those bits.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from etmvs_cli.io.mvsnet import CamFile
+
+NUM_STAGES = 4
+#: Scale of each cascade stage relative to the (resized) input image, coarsest first.
+STAGE_SCALES = (0.125, 0.25, 0.5, 1.0)
+#: Height and width of the network input must be multiples of this (three stride-2 levels in
+#: the regulariser on top of the 1/8 feature grid).
+SIZE_BASE = 64
+
+
+def resized_shape(height: int, width: int, max_height: int, max_width: int) -> tuple[int, int]:
+    """The network input size ``(new_h, new_w)`` for an image of ``(height, width)``.
+
+    Scale to fit ``max_height x max_width`` (height first, then width if still too wide), then
+    round both sides down to a multiple of 64, as the reference test loader does.
+    """
+    if height > max_height or width > max_width:
+        scale = max_height / height
+        if scale * width > max_width:
+            scale = max_width / width
+    else:
+        scale = 1.0
+    new_w = int(math.floor(scale * width / SIZE_BASE) * SIZE_BASE)
+    new_h = int(math.floor(scale * height / SIZE_BASE) * SIZE_BASE)
+    return new_h, new_w
+
+
+def scale_intrinsic(intrinsic: np.ndarray, scale_x: float, scale_y: float) -> np.ndarray:
+    """Rows 0 and 1 of a (3, 3) intrinsic scaled by ``scale_x`` and ``scale_y`` (dtype kept)."""
+    out = np.array(intrinsic, copy=True)
+    out[0, :] *= scale_x
+    out[1, :] *= scale_y
+    return out
+
+
+def stage_projections(extrinsics: np.ndarray, intrinsics: np.ndarray) -> list[np.ndarray]:
+    """Per-stage projection stacks as the network takes them.
+
+    Args:
+        extrinsics: (V, 4, 4) world-to-camera, float32.
+        intrinsics: (V, 3, 3) at the network input resolution, float32.
+
+    Returns:
+        4 arrays (V, 2, 4, 4) float32, stage 1 (1/8 resolution) first: ``[:, 0]`` the extrinsic,
+        ``[:, 1, :3, :3]`` the intrinsic of that stage (``[:, 1]`` otherwise zero).
+    """
+    extrinsics = np.asarray(extrinsics, dtype=np.float32)
+    intrinsics = np.asarray(intrinsics, dtype=np.float32)
+    full = np.zeros((len(extrinsics), 2, 4, 4), dtype=np.float32)
+    full[:, 0] = extrinsics
+    full[:, 1, :3, :3] = intrinsics
+    stages = []
+    for scale in STAGE_SCALES:
+        stage = full.copy()
+        stage[:, 1, :2, :] = full[:, 1, :2, :] * np.float32(scale)
+        stages.append(stage)
+    return stages
+
+
+def depth_range(cam: CamFile, num_planes: int = 192, interval_scale: float = 1.06) -> tuple[float, float]:
+    """``(d_min, d_max)`` of the reference's plane sweep for a cam file's depth line.
+
+    With a third value ``num_depth`` the interval is first re-derived as
+    ``(depth_min + num_depth * interval - depth_min) / num_planes``; it is then scaled by
+    ``interval_scale``. ``d_max`` is the last value of the float32 ``np.arange`` the reference
+    builds (not ``depth_min + 191 * interval``, which differs in the last bits).
+    """
+    depth_min, interval = cam.depth_min, cam.depth_interval
+    if cam.num_depth is not None:
+        depth_max = depth_min + cam.num_depth * interval
+        interval = (depth_max - depth_min) / num_planes
+    interval *= interval_scale
+    planes = np.arange(depth_min, depth_min + interval * (num_planes - 0.5), interval, dtype=np.float32)
+    return float(planes[0]), float(planes[-1])

@@ -1,0 +1,74 @@
+"""Pictures for people: coloured depth and confidence previews, contact sheets."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from etmvs_cli.io.atomic import atomic_path
+
+
+def colorize_depth(depth: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:
+    """(H, W) depth -> (H, W, 3) uint8 BGR, near = warm, far = cool, robust to outliers.
+
+    The colour scale spans the 2nd to 98th percentile of the valid depths; invalid pixels
+    (non-finite, non-positive or outside ``valid``) are black.
+    """
+    depth = np.asarray(depth, dtype=np.float32)
+    ok = np.isfinite(depth) & (depth > 0)
+    if valid is not None:
+        ok &= valid
+    out = np.zeros((*depth.shape, 3), dtype=np.uint8)
+    if not ok.any():
+        return out
+    lo, hi = np.percentile(depth[ok], [2, 98])
+    scaled = np.clip((depth - lo) / max(hi - lo, 1e-12), 0, 1)
+    colored = cv2.applyColorMap(((1 - scaled) * 255).astype(np.uint8), cv2.COLORMAP_TURBO)
+    out[ok] = colored[ok]
+    return out
+
+
+def colorize_confidence(confidence: np.ndarray) -> np.ndarray:
+    """(H, W) confidence in [0, 1] -> (H, W, 3) uint8 BGR (viridis: dark = unsure)."""
+    scaled = np.clip(np.nan_to_num(confidence, nan=0.0), 0, 1)
+    return cv2.applyColorMap((scaled * 255).astype(np.uint8), cv2.COLORMAP_VIRIDIS)
+
+
+def depth_preview(image_rgb: np.ndarray, depth: np.ndarray, confidence: np.ndarray) -> np.ndarray:
+    """Image | depth | confidence side by side, (H, 3W, 3) uint8 BGR, all at the depth's size."""
+    height, width = depth.shape
+    image = np.asarray(image_rgb)
+    if image.dtype != np.uint8:
+        image = np.clip(image * 255 + 0.5, 0, 255).astype(np.uint8)
+    image = cv2.resize(image[:, :, ::-1], (width, height), interpolation=cv2.INTER_AREA)
+    return np.concatenate([image, colorize_depth(depth), colorize_confidence(confidence)], axis=1)
+
+
+def contact_sheet(paths: Sequence[Path], columns: int = 2, tile_width: int = 960) -> np.ndarray:
+    """Tile the pictures at ``paths`` into one (rows x columns) BGR image, labelled by file stem."""
+    tiles = []
+    for path in paths:
+        tile = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if tile is None:
+            continue
+        scale = tile_width / tile.shape[1]
+        tile = cv2.resize(tile, (tile_width, max(1, round(tile.shape[0] * scale))), interpolation=cv2.INTER_AREA)
+        cv2.putText(tile, path.stem, (8, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.7, (255, 255, 255), 2, cv2.LINE_AA)
+        tiles.append(tile)
+    if not tiles:
+        return np.zeros((64, tile_width, 3), dtype=np.uint8)
+    tile_height = max(t.shape[0] for t in tiles)
+    tiles = [np.pad(t, ((0, tile_height - t.shape[0]), (0, 0), (0, 0))) for t in tiles]
+    tiles += [np.zeros_like(tiles[0])] * (-len(tiles) % columns)
+    rows = [np.concatenate(tiles[i : i + columns], axis=1) for i in range(0, len(tiles), columns)]
+    return np.concatenate(rows, axis=0)
+
+
+def write_image(path: str | Path, image_bgr: np.ndarray) -> None:
+    """Write a PNG or JPEG atomically (the suffix picks the format)."""
+    with atomic_path(path) as tmp:
+        if not cv2.imwrite(str(tmp), image_bgr):
+            raise OSError(f"cannot write image {path}")
