@@ -62,14 +62,23 @@ class Scene:
         if not pair_path.is_file():
             raise InputError("scene has no pair.txt (MVSNet layout expected)", self.root)
         self.pairs: dict[int, PairEntry] = {e.ref: e for e in read_pair(pair_path)}
+        if not self.pairs:
+            raise InputError("pair.txt lists no view", pair_path)
+        self.cams: dict[int, CamFile] = {}
         for entry in self.pairs.values():
             for view in [entry.ref, *entry.sources]:
+                if view in self.cams:
+                    continue
                 if not self.cam_path(view).is_file():
                     raise InputError(f"pair.txt names view {view}, but {self.cam_path(view)} is missing", pair_path)
-                if self.image_path(view) is None:
+                image = self.image_path(view)
+                if image is None:
                     raise InputError(
                         f"pair.txt names view {view}, but images/{view:08d}.jpg (or .png) is missing", pair_path
                     )
+                if not cv2.haveImageReader(str(image)):
+                    raise InputError("not an image file OpenCV can read", image)
+                self.cams[view] = read_cam(self.cam_path(view))
 
     @property
     def view_ids(self) -> list[int]:
@@ -110,7 +119,7 @@ class Scene:
         target: tuple[int, int] | None = None
         for view in view_ids:
             image = read_image_rgb(self.image_path(view))
-            cam = read_cam(self.cam_path(view))
+            cam = self.cams[view]
             height, width = image.shape[:2]
             if target is None:
                 target = resized_shape(height, width, max_height, max_width)

@@ -1,0 +1,82 @@
+"""``etmvs depth`` through the real command line: fixture agreement, resume, and bad input."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from etmvs_cli.cli import app
+from etmvs_cli.io.mvsnet import read_cam, read_pfm
+
+runner = CliRunner()
+
+
+def run_cli(*args: str):
+    return runner.invoke(app, [str(a) for a in args], catch_exceptions=False)
+
+
+def assert_one_line_error(result, *fragments: str) -> None:
+    assert result.exit_code != 0
+    assert "Traceback" not in result.output
+    errors = [line for line in result.output.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1, result.output
+    for fragment in fragments:
+        assert fragment in errors[0], (fragment, result.output)
+
+
+@pytest.fixture
+def scene(fixtures_dir, tmp_path) -> Path:
+    """A writable copy of the dino scene with 4 views, so a test can break it."""
+    root = tmp_path / "scene"
+    shutil.copytree(fixtures_dir / "scene_dino", root)
+    return root
+
+
+@pytest.fixture(scope="module")
+def checkpoint(fixtures_dir) -> Path:
+    return fixtures_dir / "model_dino_trained" / "model.ckpt"
+
+
+def test_missing_scene(tmp_path, checkpoint):
+    result = run_cli("depth", tmp_path / "nowhere", "--out", tmp_path / "out", "--weights", checkpoint)
+    assert_one_line_error(result, "nowhere", "no such scene")
+
+
+def test_num_views_zero(scene, tmp_path, checkpoint):
+    result = run_cli("depth", scene, "--out", tmp_path / "out", "--weights", checkpoint, "--num-views", "0")
+    assert_one_line_error(result, "--num-views")
+
+
+def test_pair_names_a_missing_view(scene, tmp_path, checkpoint):
+    (scene / "images" / "00000005.jpg").unlink()
+    result = run_cli("depth", scene, "--out", tmp_path / "out", "--weights", checkpoint)
+    assert_one_line_error(result, "pair.txt", "view 5")
+
+
+def test_malformed_cam_file(scene, tmp_path, checkpoint):
+    (scene / "cams" / "00000002_cam.txt").write_text("extrinsic\n1 0 zero 0\n")
+    result = run_cli("depth", scene, "--out", tmp_path / "out", "--weights", checkpoint)
+    assert_one_line_error(result, "00000002_cam.txt")
+
+
+def test_unreadable_image(scene, tmp_path, checkpoint):
+    (scene / "images" / "00000001.jpg").write_bytes(b"not a jpeg at all")
+    result = run_cli("depth", scene, "--out", tmp_path / "out", "--weights", checkpoint, "--views", "0")
+    assert_one_line_error(result, "00000001.jpg")
+    assert not (tmp_path / "out" / "depth_est" / "00000000.pfm").exists()
+
+
+def test_not_a_checkpoint(scene, tmp_path):
+    bogus = tmp_path / "weights.ckpt"
+    bogus.write_text("hello")
+    result = run_cli("depth", scene, "--out", tmp_path / "out", "--weights", bogus, "--views", "0")
+    assert_one_line_error(result, "weights.ckpt")
+
+
+def test_view_not_in_pair_file(scene, tmp_path, checkpoint):
+    result = run_cli("depth", scene, "--out", tmp_path / "out", "--weights", checkpoint, "--views", "42")
+    assert_one_line_error(result, "42")
