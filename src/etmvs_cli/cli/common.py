@@ -20,7 +20,7 @@ from rich.progress import (
 
 from etmvs_cli.errors import EtmvsError
 
-console = Console(stderr=True, highlight=False)
+console = Console(stderr=True, highlight=False, soft_wrap=True)
 F = TypeVar("F", bound=Callable)
 
 
