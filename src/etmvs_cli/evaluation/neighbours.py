@@ -1,0 +1,55 @@
+"""Nearest-neighbour queries on point clouds with scipy's KD-tree, in parallel and cache-friendly.
+
+KD-tree queries in random order miss the cache on every point; sorting the queries into spatial
+order first makes them about five times faster on DTU-sized clouds.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+#: Edge of the cells that order queries (mm on DTU): a few hundred points per cell.
+_ORDER_CELL = 2.0
+
+
+def build_tree(points: np.ndarray, leafsize: int = 16) -> cKDTree:
+    """A KD-tree over ``points`` (N, 3); sliding-midpoint splits, which build fastest.
+
+    Small leaves suit searches of a small radius (the thinning); leaves of about 64 points make
+    nearest-neighbour searches from far away (outliers, holes) visit fewer boxes.
+    """
+    return cKDTree(points, leafsize=leafsize, balanced_tree=False, compact_nodes=False)
+
+
+def spatial_order(points: np.ndarray, cell: float = _ORDER_CELL) -> np.ndarray:
+    """A permutation (N,) that visits ``points`` (N, 3) cell by cell (cells of edge ``cell``)."""
+    if len(points) == 0:
+        return np.zeros(0, dtype=np.int64)
+    # 20 bits of cell index per axis; farther points (outliers) share the edge cells
+    key = np.zeros(len(points), dtype=np.int64)
+    for axis in range(3):
+        coord = points[:, axis]
+        if not (np.isfinite(coord.min()) and np.isfinite(coord.max())):
+            coord = np.where(np.isfinite(coord), coord, 0.0)
+        cells = np.minimum((coord - coord.min()) * (1.0 / cell), 2**20 - 1).astype(np.int64)
+        key <<= 20
+        key |= cells
+    return np.argsort(key)
+
+
+def nearest_distances(
+    queries: np.ndarray, tree: cKDTree, max_distance: float, workers: int = -1
+) -> np.ndarray:
+    """Euclidean distance (N,) from each of ``queries`` (N, 3) to its nearest point of ``tree``.
+
+    Exact below ``max_distance``; ``inf`` where no point of the tree is closer than that (the
+    smaller ``max_distance``, the less a query far from every target costs).
+    """
+    distances = np.full(len(queries), np.inf)
+    if len(queries) == 0 or tree.n == 0:
+        return distances
+    order = spatial_order(queries)
+    found, _ = tree.query(queries[order], k=1, distance_upper_bound=max_distance, workers=workers)
+    distances[order] = found
+    return distances
