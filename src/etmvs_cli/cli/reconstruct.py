@@ -1,1 +1,170 @@
-"""Command module (filled in by its own issue)."""
+"""``etmvs reconstruct``: photos to a point cloud and a mesh, in a resumable workspace."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from etmvs_cli.cli.app import app
+from etmvs_cli.cli.common import console, fail, parse_float_list, progress_bar, reports_errors
+from etmvs_cli.reconstruct import STAGES, Progress
+
+
+class StageBars(Progress):
+    """One rich progress bar per stage, on stderr."""
+
+    def __init__(self, bars):
+        self.bars = bars
+        self.tasks: dict[str, int] = {}
+
+    def _task(self, stage: str, total: int | None = None) -> int:
+        if stage not in self.tasks:
+            self.tasks[stage] = self.bars.add_task(stage, total=total)
+        return self.tasks[stage]
+
+    def begin(self, stage: str, total: int | None) -> None:
+        self.bars.update(self._task(stage, total), total=total, completed=0)
+
+    def update(self, stage: str, done: int | None = None, total: int | None = None, note: str = "") -> None:
+        task = self._task(stage, total)
+        changes = {"description": f"{stage} ({note})" if note else stage}
+        if total is not None:
+            changes["total"] = total
+        if done is not None:
+            changes["completed"] = done
+        self.bars.update(task, **changes)
+
+    def end(self, stage: str, outcome: str) -> None:
+        task = self._task(stage, 1)
+        total = self.bars.tasks[task].total or 1
+        label = {"done": stage, "skipped": f"{stage} (done earlier)", "failed": f"{stage} (failed)"}[outcome]
+        completed = total if outcome != "failed" else self.bars.tasks[task].completed
+        self.bars.update(task, description=label, total=total, completed=completed)
+
+    def note(self, message: str) -> None:
+        self.bars.console.print(f"[yellow]note[/]: {message}", soft_wrap=True)
+
+
+def parse_range(value: str | None, option: str) -> tuple[float, float] | None:
+    if value is None:
+        return None
+    numbers = parse_float_list(value, option)
+    if len(numbers) != 2:
+        fail(f"{option}: expected MIN,MAX, got {value!r}")
+    return numbers[0], numbers[1]
+
+
+def parse_bbox(value: str | None) -> tuple[float, ...] | None:
+    if value is None:
+        return None
+    numbers = parse_float_list(value, "--bbox")
+    if len(numbers) != 6:
+        fail(f"--bbox: expected six numbers xmin,ymin,zmin,xmax,ymax,zmax, got {value!r}")
+    return tuple(numbers)
+
+
+def print_summary(summary: dict, workspace: Path) -> None:
+    """The outcome in a few lines on stderr."""
+    parts = []
+    if summary.get("images") is not None:
+        parts.append(f"{summary.get('registered')} of {summary['images']} images registered")
+    if summary.get("views") is not None:
+        parts.append(f"{summary['views']} views")
+    if summary.get("points") is not None:
+        parts.append(f"{summary['points']:,} points")
+    if summary.get("mesh"):
+        parts.append(f"mesh of {summary['mesh'].get('faces', 0):,} triangles")
+    console.print(f"[green]done[/]: {', '.join(parts)}")
+    for key in ("cloud", "mesh", "contact_sheet", "scene"):
+        path = summary.get("outputs", {}).get(key)
+        if path:
+            console.print(f"  {key:13s} {workspace / path}")
+    seconds = {k: v for k, v in summary.get("seconds", {}).items() if v is not None}
+    if seconds:
+        console.print("  seconds       " + ", ".join(f"{k} {v:.1f}" for k, v in seconds.items()))
+    console.print(f"  summary       {workspace / 'summary.json'}")
+
+
+def sfm_options(max_image_size, max_features, matcher, camera_model, camera_mode, seed, threads, verbose):
+    from etmvs_cli.sfm import SfmOptions
+
+    return SfmOptions(max_image_size=max_image_size, max_features=max_features, matcher=matcher,
+                      camera_model=camera_model, camera_mode=camera_mode, seed=seed, num_threads=threads,
+                      verbose=verbose)
+
+
+def scene_options(num_sources, depth_range, bbox):
+    from etmvs_cli.scene_writer import SceneOptions
+
+    return SceneOptions(num_sources=num_sources, depth_range=parse_range(depth_range, "--depth-range"),
+                        bbox=parse_bbox(bbox))
+
+
+# Options shared with ``etmvs sfm`` (defined once, used by both commands).
+IMAGES_ARG = typer.Argument(..., help="Folder of photos of one object or scene (jpg, png, tif, bmp), 3 or more, overlapping.")
+WORKSPACE_OPT = typer.Option(..., "--workspace", help="Workspace folder for every output; a second run resumes in it.")
+MAX_IMAGE_SIZE_OPT = typer.Option(1600, "--max-image-size", help="Longest image side for feature extraction (pixels).")
+MAX_FEATURES_OPT = typer.Option(8192, "--max-features", help="SIFT features per image at most.")
+MATCHER_OPT = typer.Option("auto", "--matcher", help="auto (exhaustive up to 100 images, sequential beyond for numbered video frames), exhaustive or sequential.")
+CAMERA_MODEL_OPT = typer.Option("auto", "--camera-model", help="auto (maps with SIMPLE_RADIAL and with SIMPLE_PINHOLE cameras, keeps the model that registers and explains more), or one COLMAP model: SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL, OPENCV.")
+CAMERA_MODE_OPT = typer.Option("auto", "--camera-mode", help="auto (one shared camera when all images have the same size), single or per-image.")
+SEED_OPT = typer.Option(0, "--seed", help="Random seed of RANSAC and the mapper.")
+THREADS_OPT = typer.Option(-1, "--threads", help="CPU threads for structure from motion (-1: all). With 1 the poses are exactly reproducible.")
+NUM_SOURCES_OPT = typer.Option(10, "--num-sources", help="Source views kept per view in pair.txt (MVSNet view selection).")
+DEPTH_RANGE_OPT = typer.Option(None, "--depth-range", help="MIN,MAX depth for every view, instead of the range from the sparse points.")
+BBOX_OPT = typer.Option(None, "--bbox", help="xmin,ymin,zmin,xmax,ymax,zmax of the object in world units; each view's depth range is that of the box.")
+FROM_OPT = typer.Option(None, "--from", help=f"Redo from this stage on: {', '.join(STAGES)}.")
+VERBOSE_OPT = typer.Option(False, "--verbose", help="Show COLMAP's log lines.")
+
+
+@app.command()
+@reports_errors
+def reconstruct(
+    images: Path = IMAGES_ARG,
+    workspace: Path = WORKSPACE_OPT,
+    weights: Path = typer.Option(None, "--weights", "-w", help="ET-MVSNet checkpoint for the depth stage. Default: the bundled weights (required while none are bundled)."),
+    device: str = typer.Option("auto", "--device", help="auto (CUDA when available), cpu or cuda, for depth and fusion."),
+    max_width: int = typer.Option(1152, "--max-width", help="Largest network input width for the depth stage."),
+    max_height: int = typer.Option(864, "--max-height", help="Largest network input height for the depth stage."),
+    num_views: int = typer.Option(5, "--num-views", "-n", help="Views per depth estimate: the reference and its best N-1 sources."),
+    conf: float = typer.Option(None, "--conf", help="Fusion confidence threshold (default 0.55, the dynamic-check rule)."),
+    mesh: bool = typer.Option(True, "--mesh/--no-mesh", help="Mesh the fused cloud (Poisson) as the last stage."),
+    mesh_depth: int = typer.Option(None, "--mesh-depth", help="Poisson octree depth (default: the mesher's)."),
+    from_stage: str = FROM_OPT,
+    max_image_size: int = MAX_IMAGE_SIZE_OPT,
+    max_features: int = MAX_FEATURES_OPT,
+    matcher: str = MATCHER_OPT,
+    camera_model: str = CAMERA_MODEL_OPT,
+    camera_mode: str = CAMERA_MODE_OPT,
+    seed: int = SEED_OPT,
+    threads: int = THREADS_OPT,
+    num_sources: int = NUM_SOURCES_OPT,
+    depth_range: str = DEPTH_RANGE_OPT,
+    bbox: str = BBOX_OPT,
+    verbose: bool = VERBOSE_OPT,
+) -> None:
+    """Photos to a point cloud and a mesh: poses, views, depth, fusion, mesh.
+
+    Each stage is kept in the workspace: run again to resume, --from STAGE to redo.
+    """
+    from etmvs_cli.reconstruct import (
+        DepthStageOptions,
+        FusionStageOptions,
+        MeshStageOptions,
+        PipelineOptions,
+        run_pipeline,
+    )
+
+    options = PipelineOptions(
+        sfm=sfm_options(max_image_size, max_features, matcher, camera_model, camera_mode, seed, threads, verbose),
+        scene=scene_options(num_sources, depth_range, bbox),
+        depth=DepthStageOptions(weights=weights, device=device, num_views=num_views, max_width=max_width,
+                                max_height=max_height),
+        fusion=FusionStageOptions(conf=conf, device=device),
+        mesh=MeshStageOptions(enabled=mesh, depth=mesh_depth),
+    )
+    with progress_bar() as bars:
+        summary = run_pipeline(workspace, images, options, last_stage="mesh", from_stage=from_stage,
+                               progress=StageBars(bars))
+    print_summary(summary, workspace)

@@ -1,0 +1,537 @@
+"""Photos to a point cloud and a mesh in one resumable workspace.
+
+Stages, in order: ``poses`` (structure from motion, or poses imported by ``etmvs import``),
+``views`` (view selection and depth ranges, the MVSNet-layout scene), ``depth`` (ET-MVSNet depth
+maps), ``fusion`` (one coloured point cloud) and ``mesh`` (Poisson surface). Workspace layout::
+
+    WS/summary.json          what was found and made, seconds per stage, the state of each stage
+    WS/sfm/                  the structure-from-motion run (see :mod:`etmvs_cli.sfm`)
+    WS/poses.npz             the posed images every later stage starts from
+    WS/scene/                images/, cams/, pair.txt, views.json (MVSNet layout)
+    WS/depth/                depth_est/, confidence/, cams/, images/, preview/, pair.txt
+    WS/fused.ply             the fused cloud (and fused.stats.json)
+    WS/mesh.ply              the mesh
+    WS/contact_sheet.png     the depth previews side by side
+
+A stage that finished is skipped by the next run (its outputs must still be there); an
+interrupted depth stage resumes at the first view without outputs. ``from_stage`` redoes a stage
+and every stage after it. A stage that fails leaves the stages before it done and itself marked
+``failed`` in ``summary.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from etmvs_cli.errors import InputError
+from etmvs_cli.io.atomic import write_text_atomic
+from etmvs_cli.scene_writer import SceneOptions
+from etmvs_cli.sfm import SfmOptions
+
+STAGES = ("poses", "views", "depth", "fusion", "mesh")
+SUMMARY_VERSION = 1
+#: The contact sheet shows at most this many depth previews, evenly spread over the views.
+CONTACT_SHEET_VIEWS = 24
+
+
+@dataclass
+class DepthStageOptions:
+    """What the depth stage passes to :func:`etmvs_cli.depth.run_depth`."""
+
+    weights: Path | None = None
+    device: str = "auto"
+    num_views: int = 5
+    max_width: int = 1152
+    max_height: int = 864
+
+    def settings(self) -> dict:
+        weights = None if self.weights is None else str(Path(self.weights).resolve())
+        return {"weights": weights, "num_views": self.num_views, "max_width": self.max_width,
+                "max_height": self.max_height}
+
+
+@dataclass
+class FusionStageOptions:
+    """What the fusion stage passes to :func:`etmvs_cli.fusion.fuse_workspace`."""
+
+    conf: float | None = None
+    method: str = "dynamic"
+    device: str = "auto"
+
+    def settings(self) -> dict:
+        return {"conf": self.conf, "method": self.method}
+
+
+@dataclass
+class MeshStageOptions:
+    """The mesh stage: on or off, and the Poisson octree depth (``None``: the mesher's default)."""
+
+    enabled: bool = True
+    depth: int | None = None
+
+    def settings(self) -> dict:
+        return {"depth": self.depth}
+
+
+@dataclass
+class PipelineOptions:
+    sfm: SfmOptions = field(default_factory=SfmOptions)
+    scene: SceneOptions = field(default_factory=SceneOptions)
+    depth: DepthStageOptions = field(default_factory=DepthStageOptions)
+    fusion: FusionStageOptions = field(default_factory=FusionStageOptions)
+    mesh: MeshStageOptions = field(default_factory=MeshStageOptions)
+
+
+class Progress:
+    """What the pipeline tells about its progress; the default says nothing.
+
+    ``begin(stage, total)`` as a stage starts (``total`` steps, ``None`` when unknown),
+    ``update(stage, done, total, note)`` as it goes, ``end(stage, outcome)`` with ``outcome``
+    one of ``done``, ``skipped``, ``failed``; ``note(message)`` for one-line remarks.
+    """
+
+    def begin(self, stage: str, total: int | None) -> None: ...
+
+    def update(self, stage: str, done: int | None = None, total: int | None = None, note: str = "") -> None: ...
+
+    def end(self, stage: str, outcome: str) -> None: ...
+
+    def note(self, message: str) -> None: ...
+
+
+class Workspace:
+    """The paths of a reconstruction workspace and its ``summary.json``."""
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+        if self.root.exists() and not self.root.is_dir():
+            raise InputError("the workspace must be a folder, but a file has this name", self.root)
+
+    sfm_dir = property(lambda self: self.root / "sfm")
+    poses_path = property(lambda self: self.root / "poses.npz")
+    scene_dir = property(lambda self: self.root / "scene")
+    depth_dir = property(lambda self: self.root / "depth")
+    cloud_path = property(lambda self: self.root / "fused.ply")
+    mesh_path = property(lambda self: self.root / "mesh.ply")
+    contact_sheet_path = property(lambda self: self.root / "contact_sheet.png")
+    summary_path = property(lambda self: self.root / "summary.json")
+
+    def relative(self, path: Path) -> str:
+        """``path`` as ``summary.json`` records it: relative to the workspace folder."""
+        return path.relative_to(self.root).as_posix()
+
+    def stage_outputs(self, stage: str) -> list[Path]:
+        """The files whose presence says a finished stage is still usable."""
+        return {
+            "poses": [self.poses_path],
+            "views": [self.scene_dir / "pair.txt", self.scene_dir / "views.json"],
+            "depth": [self.depth_dir / "pair.txt"],
+            "fusion": [self.cloud_path],
+            "mesh": [self.mesh_path],
+        }[stage]
+
+    def stage_folders(self, stage: str) -> list[Path]:
+        """What a stage writes, removed before the stage is redone from scratch."""
+        return {
+            "poses": [self.sfm_dir, self.poses_path, self.root / "import"],
+            "views": [self.scene_dir],
+            "depth": [self.depth_dir, self.contact_sheet_path],
+            "fusion": [self.cloud_path, self.cloud_path.with_suffix(".stats.json")],
+            "mesh": [self.mesh_path],
+        }[stage]
+
+    def load_summary(self) -> dict:
+        if not self.summary_path.is_file():
+            return {"version": SUMMARY_VERSION, "stages": {}}
+        try:
+            summary = json.loads(self.summary_path.read_text())
+        except (OSError, ValueError):
+            raise InputError("summary.json is not readable JSON; remove it to start this workspace afresh",
+                             self.summary_path) from None
+        summary.setdefault("stages", {})
+        return summary
+
+    def save_summary(self, summary: dict) -> None:
+        """Write ``summary.json`` atomically, the headline entries first and ``stages`` last."""
+        first = ["version", "images", "registered", "left_out", "sparse_points", "views", "points", "mesh",
+                 "outputs", "seconds"]
+        ordered = {k: summary[k] for k in first if k in summary}
+        ordered.update((k, v) for k, v in summary.items() if k not in ordered and k != "stages")
+        ordered["stages"] = summary.get("stages", {})
+        self.root.mkdir(parents=True, exist_ok=True)
+        write_text_atomic(self.summary_path, json.dumps(ordered, indent=1, default=str) + "\n")
+
+
+def _remove(paths: list[Path]) -> None:
+    for path in paths:
+        if path.is_dir():
+            shutil.rmtree(path)
+        elif path.exists():
+            path.unlink()
+
+
+def stage_is_done(ws: Workspace, summary: dict, stage: str) -> bool:
+    record = summary["stages"].get(stage, {})
+    return record.get("status") == "done" and all(p.exists() for p in ws.stage_outputs(stage))
+
+
+def _differences(old: dict, new: dict) -> list[str]:
+    return [f"{key} {old.get(key)!r} -> {new.get(key)!r}" for key in sorted(set(old) | set(new))
+            if old.get(key) != new.get(key)]
+
+
+@dataclass
+class _Run:
+    """One pipeline run: where, with what, and the summary it keeps up to date."""
+
+    ws: Workspace
+    images_dir: Path | None
+    options: PipelineOptions
+    progress: Progress
+    summary: dict
+    overwrite_depth: bool = False
+    folder: object = None  # the scanned photos (sfm.ImageFolder), once checked
+
+    def save(self) -> None:
+        self.ws.save_summary(self.summary)
+
+
+def _stage_settings(run: _Run, stage: str) -> dict:
+    options = run.options
+    if stage == "poses":
+        sfm = {k: v for k, v in asdict(options.sfm).items() if k not in ("num_threads", "verbose")}
+        return {"source": "sfm", "images_dir": str(run.images_dir.resolve()) if run.images_dir else None, **sfm}
+    if stage == "views":
+        return asdict(options.scene)
+    if stage == "depth":
+        return options.depth.settings()
+    if stage == "fusion":
+        return options.fusion.settings()
+    return options.mesh.settings()
+
+
+# --- the stages -------------------------------------------------------------------------------
+
+
+def _run_poses(run: _Run) -> dict:
+    from etmvs_cli.io.colmap import read_colmap_model
+    from etmvs_cli.sfm import run_sfm, scan_images
+
+    if run.images_dir is None:
+        raise InputError("structure from motion needs the folder of photos")
+    folder = run.folder or scan_images(run.images_dir)
+    steps = ["features", "matching", "mapping", "merging", "undistortion"]
+    run.progress.begin("poses", len(steps))
+    if folder.unreadable:
+        run.progress.note(f"poses: skipping {len(folder.unreadable)} unreadable image(s): "
+                          f"{', '.join(folder.unreadable[:5])}")
+
+    def on_step(name: str) -> None:
+        run.progress.update("poses", done=steps.index(name), total=len(steps), note=name)
+
+    result = run_sfm(run.images_dir, run.ws.sfm_dir, run.options.sfm, on_step=on_step, folder=folder)
+    model = read_colmap_model(result.model_dir, result.image_dir, source="sfm")
+    model.save(run.ws.poses_path)
+    run.progress.update("poses", done=len(steps), total=len(steps))
+    if result.left_out:
+        run.progress.note(f"poses: {len(result.left_out)} of {len(result.images)} images did not register: "
+                          f"{', '.join(result.left_out[:8])}{' ...' if len(result.left_out) > 8 else ''}")
+    details = result.to_json()
+    run.summary.update(images=len(result.images), registered=len(result.registered),
+                       left_out=result.left_out, sparse_points=result.points)
+    return details
+
+
+def _run_views(run: _Run) -> dict:
+    from etmvs_cli.scene_writer import write_scene
+    from etmvs_cli.sparse_model import SparseModel
+
+    model = SparseModel.load(run.ws.poses_path)
+    run.progress.begin("views", model.num_views)
+    report = write_scene(model, run.ws.scene_dir, run.options.scene,
+                         on_view=lambda done, total: run.progress.update("views", done=done, total=total))
+    if report.left_out:
+        run.progress.note(f"views: {len(report.left_out)} image(s) left out: "
+                          + "; ".join(f"{k} ({v})" for k, v in list(report.left_out.items())[:4]))
+    run.summary.update(views=len(report.views))
+    run.summary.setdefault("outputs", {})["scene"] = run.ws.relative(run.ws.scene_dir)
+    return {"views": len(report.views), "left_out": report.left_out}
+
+
+def _run_depth(run: _Run) -> dict:
+    from etmvs_cli.depth import DepthOptions, run_depth
+
+    opts = run.options.depth
+    options = DepthOptions(weights=opts.weights, num_views=opts.num_views, max_width=opts.max_width,
+                           max_height=opts.max_height, device=opts.device, overwrite=run.overwrite_depth)
+    state = {"done": 0, "total": None}
+
+    def on_start(total: int) -> None:
+        state["total"] = total
+        run.progress.begin("depth", total)
+
+    def on_view(view: int, skipped: bool) -> None:
+        state["done"] += 1
+        run.progress.update("depth", done=state["done"], total=state["total"])
+
+    written = run_depth(run.ws.scene_dir, run.ws.depth_dir, options, on_view=on_view, on_start=on_start)
+    write_contact_sheet(run.ws.depth_dir / "preview", run.ws.contact_sheet_path)
+    run.summary.setdefault("outputs", {}).update(depth=run.ws.relative(run.ws.depth_dir),
+                                                 contact_sheet=run.ws.relative(run.ws.contact_sheet_path))
+    return {"views_written": len(written), "views": state["total"]}
+
+
+def _run_fusion(run: _Run) -> dict:
+    from etmvs_cli.fusion import FusionOptions, fuse_workspace
+
+    opts = run.options.fusion
+    options = FusionOptions(method=opts.method, conf=opts.conf, device=opts.device)
+    run.progress.begin("fusion", None)
+    options.validate()
+    result = fuse_workspace(run.ws.depth_dir, run.ws.cloud_path, options,
+                            progress=lambda done, total, _stats: run.progress.update("fusion", done=done, total=total))
+    points = int(len(result.points))
+    run.summary.update(points=points)
+    run.summary.setdefault("outputs", {})["cloud"] = run.ws.relative(run.ws.cloud_path)
+    return {"points": points}
+
+
+def _run_mesh(run: _Run) -> dict:
+    from etmvs_cli.fusion.mesh import MeshOptions, mesh_from_ply
+
+    run.progress.begin("mesh", 1)
+    options = MeshOptions() if run.options.mesh.depth is None else MeshOptions(depth=run.options.mesh.depth)
+    result = mesh_from_ply(run.ws.cloud_path, run.ws.mesh_path, options)
+    run.progress.update("mesh", done=1, total=1)
+    details = {"vertices": int(result.num_vertices), "faces": int(result.num_triangles)}
+    run.summary["mesh"] = details
+    run.summary.setdefault("outputs", {})["mesh"] = run.ws.relative(run.ws.mesh_path)
+    return details
+
+
+#: Top-level summary entries and ``outputs`` entries each stage writes (dropped when it is redone).
+_SUMMARY_KEYS = {"poses": ["images", "registered", "left_out", "sparse_points"], "views": ["views"],
+                 "depth": [], "fusion": ["points"], "mesh": ["mesh"]}
+_OUTPUT_KEYS = {"poses": [], "views": ["scene"], "depth": ["depth", "contact_sheet"], "fusion": ["cloud"],
+                "mesh": ["mesh"]}
+
+_STAGE_FUNCTIONS: dict[str, Callable[[_Run], dict]] = {
+    "poses": _run_poses, "views": _run_views, "depth": _run_depth, "fusion": _run_fusion, "mesh": _run_mesh,
+}
+
+
+def write_contact_sheet(preview_dir: Path, out_path: Path, limit: int = CONTACT_SHEET_VIEWS) -> Path | None:
+    """Tile the depth previews (image | depth | confidence) of ``preview_dir`` into one PNG."""
+    from etmvs_cli.preview import contact_sheet, write_image
+
+    previews = sorted(preview_dir.glob("*.png"))
+    if not previews:
+        return None
+    if len(previews) > limit:
+        step = len(previews) / limit
+        previews = [previews[int(i * step)] for i in range(limit)]
+    write_image(out_path, contact_sheet(previews, columns=2, tile_width=720))
+    return out_path
+
+
+# --- the driver -------------------------------------------------------------------------------
+
+
+def run_pipeline(
+    workspace: str | Path,
+    images_dir: str | Path | None,
+    options: PipelineOptions | None = None,
+    last_stage: str = "mesh",
+    from_stage: str | None = None,
+    progress: Progress | None = None,
+) -> dict:
+    """Run the stages up to ``last_stage`` in ``workspace``; returns the summary it wrote.
+
+    ``images_dir``: the photos (only needed while the poses stage has to run). Finished stages
+    are skipped unless ``from_stage`` names them or an earlier stage. Raises the library's
+    typed errors; the summary then records the failed stage.
+    """
+    options = options or PipelineOptions()
+    progress = progress or Progress()
+    if last_stage not in STAGES:
+        raise InputError(f"unknown stage {last_stage!r}; stages are {', '.join(STAGES)}")
+    if from_stage is not None and from_stage not in STAGES:
+        raise InputError(f"--from must be one of {', '.join(STAGES)}, got {from_stage!r}")
+    if last_stage == "mesh" and not options.mesh.enabled:
+        last_stage = "fusion"
+    ws = Workspace(workspace)
+    images_dir = Path(images_dir) if images_dir is not None else None
+    summary = ws.load_summary()
+    run = _Run(ws, images_dir, options, progress, summary)
+    stages = list(STAGES[: STAGES.index(last_stage) + 1])
+    if from_stage != "poses":
+        _check_same_photos(run)
+    _validate_before_running(run, stages, from_stage)
+
+    first_to_run = _first_stage_to_run(run, stages, from_stage)
+    for stage in stages:
+        if first_to_run is None or STAGES.index(stage) < STAGES.index(first_to_run):
+            record = summary["stages"].get(stage, {})
+            changed = _differences(record.get("settings", {}), _stage_settings(run, stage))
+            if changed and record.get("settings", {}).get("source", "sfm") == "sfm":
+                progress.note(f"{stage}: kept from an earlier run although settings differ "
+                              f"({'; '.join(changed[:3])}); --from {stage} redoes it")
+            progress.end(stage, "skipped")
+            continue
+        _execute(run, stage, resume=(stage == first_to_run and from_stage is None))
+    _finish_summary(summary)
+    run.save()
+    return summary
+
+
+def _finish_summary(summary: dict) -> None:
+    """The top-level entries every summary has, ``None`` where a stage has not produced them."""
+    summary["version"] = SUMMARY_VERSION
+    for key in ("images", "registered", "points"):
+        summary.setdefault(key, None)
+    outputs = summary.setdefault("outputs", {})
+    for key in ("cloud", "mesh"):
+        outputs.setdefault(key, None)
+    summary["seconds"] = {s: summary["stages"][s].get("seconds") for s in STAGES if s in summary["stages"]}
+
+
+def _check_same_photos(run: _Run) -> None:
+    record = run.summary["stages"].get("poses", {})
+    settings = record.get("settings", {})
+    recorded = settings.get("images_dir")
+    if record.get("status") == "done" and settings.get("source") == "sfm" and recorded and run.images_dir is not None:
+        if Path(recorded) != run.images_dir.resolve():
+            raise InputError(
+                f"this workspace was made from the photos in {recorded}; use another --workspace, "
+                "or --from poses to start it again with these",
+                run.ws.root,
+            )
+
+
+def _validate_before_running(run: _Run, stages: list[str], from_stage: str | None) -> None:
+    """Refuse, before anything is written, what cannot work."""
+    poses = run.summary["stages"].get("poses", {})
+    imported = poses.get("settings", {}).get("source") == "import"
+    if imported and from_stage == "poses":
+        raise InputError("the poses of this workspace were imported (etmvs import); import them again "
+                         "instead of --from poses", run.ws.root)
+    if from_stage == "poses" or not stage_is_done(run.ws, run.summary, "poses"):
+        if run.images_dir is None:
+            raise InputError("no poses in this workspace yet: give the folder of photos")
+        from etmvs_cli.sfm import scan_images
+
+        run.folder = scan_images(run.images_dir)
+        run.options.sfm.validate()
+    run.options.scene.validate()
+    redo_from = STAGES.index(from_stage) if from_stage is not None else len(STAGES)
+    depth_will_run = "depth" in stages and (redo_from <= STAGES.index("depth")
+                                            or not stage_is_done(run.ws, run.summary, "depth"))
+    if depth_will_run:
+        from etmvs_cli.depth import resolve_weights
+
+        resolve_weights(run.options.depth.weights)
+    if "fusion" in stages:
+        from etmvs_cli.fusion import FusionOptions
+
+        fusion = run.options.fusion
+        FusionOptions(method=fusion.method, conf=fusion.conf, device=fusion.device).validate()
+    if "mesh" in stages and run.options.mesh.depth is not None:
+        from etmvs_cli.fusion.mesh import MeshOptions
+
+        MeshOptions(depth=run.options.mesh.depth).validate()
+
+
+def _first_stage_to_run(run: _Run, stages: list[str], from_stage: str | None) -> str | None:
+    if from_stage is not None:
+        return from_stage if STAGES.index(from_stage) <= STAGES.index(stages[-1]) else None
+    for stage in stages:
+        if not stage_is_done(run.ws, run.summary, stage):
+            return stage
+    return None
+
+
+def _execute(run: _Run, stage: str, resume: bool) -> None:
+    """Run one stage: clear what it and later stages made, run it, record the outcome."""
+    summary, ws = run.summary, run.ws
+    record = summary["stages"].get(stage, {})
+    settings = _stage_settings(run, stage)
+    interrupted_depth = (stage == "depth" and resume and record.get("status") in ("running", "failed")
+                         and record.get("settings") == settings)
+    for later in STAGES[STAGES.index(stage):]:
+        if later in summary["stages"] and later != stage:
+            summary["stages"][later]["status"] = "stale"
+        for key in _SUMMARY_KEYS[later]:
+            summary.pop(key, None)
+        for key in _OUTPUT_KEYS[later]:
+            summary.setdefault("outputs", {}).pop(key, None)
+    if not interrupted_depth:
+        _remove(ws.stage_folders(stage))
+    run.overwrite_depth = not interrupted_depth
+    summary["stages"][stage] = {"status": "running", "settings": settings}
+    run.save()
+    started = time.perf_counter()
+    try:
+        details = _STAGE_FUNCTIONS[stage](run)
+    except BaseException as exc:
+        failed = not isinstance(exc, KeyboardInterrupt)
+        summary["stages"][stage].update(status="failed" if failed else "running",
+                                        seconds=round(time.perf_counter() - started, 3))
+        if failed:
+            summary["stages"][stage]["error"] = str(exc).splitlines()[0] if str(exc) else exc.__class__.__name__
+        run.save()
+        run.progress.end(stage, "failed")
+        raise
+    summary["stages"][stage].update(status="done", seconds=round(time.perf_counter() - started, 3),
+                                    details=details)
+    run.save()
+    run.progress.end(stage, "done")
+
+
+def import_into_workspace(
+    workspace: str | Path,
+    path: str | Path,
+    fmt: str = "auto",
+    images_dir: str | Path | None = None,
+    scene_options: SceneOptions | None = None,
+    progress: Progress | None = None,
+) -> dict:
+    """Known poses into a workspace (``poses`` and ``views`` done), ready for the depth stage."""
+    from etmvs_cli.known_poses import detect_format, import_poses
+
+    progress = progress or Progress()
+    scene_options = scene_options or SceneOptions()
+    scene_options.validate()
+    ws = Workspace(workspace)
+    fmt = detect_format(path) if fmt == "auto" else fmt
+    ws.root.mkdir(parents=True, exist_ok=True)
+    summary = ws.load_summary()
+    for stage in STAGES:
+        summary["stages"].pop(stage, None)
+        _remove(ws.stage_folders(stage))
+    for key in ("images", "registered", "left_out", "sparse_points", "views", "points", "mesh", "outputs"):
+        summary.pop(key, None)
+    started = time.perf_counter()
+    progress.begin("poses", None)
+    model = import_poses(path, ws.root / "import", fmt, images_dir)
+    model.save(ws.poses_path)
+    summary["stages"]["poses"] = {
+        "status": "done",
+        "settings": {"source": "import", "format": fmt, "path": str(Path(path).resolve()),
+                     "images_dir": str(model.image_dir.resolve())},
+        "seconds": round(time.perf_counter() - started, 3),
+        "details": {"images": model.num_views, "sparse_points": int(len(model.points))},
+    }
+    summary.update(images=model.num_views, registered=model.num_views, left_out=[],
+                   sparse_points=int(len(model.points)))
+    progress.end("poses", "done")
+    run = _Run(ws, model.image_dir, PipelineOptions(scene=scene_options), progress, summary)
+    _execute(run, "views", resume=False)
+    summary["stages"]["views"]["settings"]["source"] = "import"
+    _finish_summary(summary)
+    run.save()
+    return summary

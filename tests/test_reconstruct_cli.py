@@ -1,0 +1,229 @@
+"""``etmvs reconstruct``, ``etmvs sfm`` and ``etmvs import`` through the real command line."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from etmvs_cli.cli import app
+from etmvs_cli.io.mvsnet import read_pair
+from etmvs_cli.io.ply import read_ply
+from etmvs_cli.reconstruct import DepthStageOptions, PipelineOptions, Progress, run_pipeline
+
+REPO = Path(__file__).resolve().parents[1]
+EXAMPLE = REPO / "examples" / "dino"
+DINO_BOX = "-0.061897,-0.018874,-0.057845,0.010897,0.068227,0.015495"
+
+runner = CliRunner()
+
+
+def run_cli(*args):
+    return runner.invoke(app, [str(a) for a in args], catch_exceptions=False)
+
+
+def assert_one_line_error(result, *fragments: str) -> str:
+    assert result.exit_code != 0, result.output
+    assert "Traceback" not in result.output
+    errors = [line for line in result.output.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1, result.output
+    for fragment in fragments:
+        assert fragment in errors[0], (fragment, result.output)
+    return errors[0]
+
+
+def read_summary(workspace: Path) -> dict:
+    return json.loads((workspace / "summary.json").read_text())
+
+
+def noise_photos(folder: Path, count: int) -> Path:
+    rng = np.random.default_rng(7)
+    folder.mkdir(parents=True)
+    for i in range(count):
+        cv2.imwrite(str(folder / f"img{i}.jpg"), rng.integers(0, 255, (240, 320, 3), dtype=np.uint8))
+    return folder
+
+
+@pytest.fixture(scope="module")
+def weights(fixtures_dir) -> Path:
+    return fixtures_dir / "model_dino_trained" / "model.ckpt"
+
+
+@pytest.mark.parametrize("command", ["sfm", "reconstruct"])
+def test_empty_folder(tmp_path, command, weights):
+    (tmp_path / "photos").mkdir()
+    extra = ["--weights", weights] if command == "reconstruct" else []
+    result = run_cli(command, tmp_path / "photos", "--workspace", tmp_path / "ws", *extra)
+    assert_one_line_error(result, "photos", "the folder is empty", "point at the folder")
+    assert not (tmp_path / "ws" / "summary.json").exists()
+
+
+def test_folder_without_images(tmp_path):
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    (photos / "readme.txt").write_text("hello")
+    (photos / "data.csv").write_text("1,2")
+    result = run_cli("sfm", photos, "--workspace", tmp_path / "ws")
+    assert_one_line_error(result, "none of its 2 file(s) is an image")
+
+
+def test_too_few_images(tmp_path):
+    photos = noise_photos(tmp_path / "photos", 2)
+    (photos / "broken.png").write_bytes(b"\x89PNG not really")
+    result = run_cli("sfm", photos, "--workspace", tmp_path / "ws")
+    assert_one_line_error(result, "only 2 readable image(s)", "broken.png", "at least 3")
+
+
+def test_missing_folder_and_bad_options(tmp_path):
+    assert_one_line_error(run_cli("sfm", tmp_path / "nowhere", "--workspace", tmp_path / "ws"), "no such folder")
+    photos = noise_photos(tmp_path / "photos", 3)
+    assert_one_line_error(run_cli("sfm", photos, "--workspace", tmp_path / "ws", "--matcher", "magic"), "--matcher")
+    assert_one_line_error(run_cli("sfm", photos, "--workspace", tmp_path / "ws", "--from", "depth"), "--from")
+    assert_one_line_error(run_cli("sfm", photos, "--workspace", tmp_path / "ws", "--bbox", "1,2,3"), "--bbox")
+    assert not (tmp_path / "ws" / "summary.json").exists()
+
+
+def test_depth_stage_without_weights_fails_before_any_work(tmp_path):
+    from etmvs_cli.weights import default_weights
+
+    if default_weights() is not None:
+        pytest.skip("this installation bundles weights")
+    photos = noise_photos(tmp_path / "photos", 3)
+    result = run_cli("reconstruct", photos, "--workspace", tmp_path / "ws")
+    assert_one_line_error(result, "--weights")
+    assert not (tmp_path / "ws" / "sfm").exists()
+
+
+@pytest.mark.slow
+def test_photos_that_do_not_overlap(tmp_path):
+    photos = noise_photos(tmp_path / "photos", 4)
+    workspace = tmp_path / "ws"
+    result = run_cli("sfm", photos, "--workspace", workspace, "--threads", "1")
+    assert_one_line_error(result, "registered 0 of 4", "overlap")
+    summary = read_summary(workspace)
+    assert summary["stages"]["poses"]["status"] == "failed"
+    assert "registered 0 of 4" in summary["stages"]["poses"]["error"]
+    assert not (workspace / "poses.npz").exists() and not (workspace / "scene").exists()
+    # running again meets the same state, not a half-made workspace
+    assert_one_line_error(run_cli("sfm", photos, "--workspace", workspace, "--threads", "1"), "registered 0 of 4")
+
+
+def test_import_middlebury_through_the_cli(dino_dir, tmp_path):
+    workspace = tmp_path / "ws"
+    result = run_cli("import", dino_dir / "dinoSR_par.txt", "--workspace", workspace, "--bbox", DINO_BOX)
+    assert result.exit_code == 0, result.output
+    summary = read_summary(workspace)
+    assert summary["images"] == 16 and summary["registered"] == 16 and summary["views"] == 16
+    assert summary["stages"]["poses"]["settings"]["source"] == "import"
+    assert len(read_pair(workspace / "scene" / "pair.txt")) == 16
+    bad = tmp_path / "bad_par.txt"
+    bad.write_text("1\nx.png 1 2 3\n")
+    assert_one_line_error(run_cli("import", bad, "--workspace", tmp_path / "ws2"), "bad_par.txt", "line 2")
+
+
+@pytest.fixture(scope="module")
+def sfm_workspace(tmp_path_factory) -> Path:
+    """``etmvs sfm`` on the example photos, single-threaded (reproducible poses)."""
+    workspace = tmp_path_factory.mktemp("example") / "ws"
+    result = run_cli("sfm", EXAMPLE, "--workspace", workspace, "--threads", "1", "--max-image-size", "640")
+    assert result.exit_code == 0, result.output
+    return workspace
+
+
+@pytest.mark.slow
+def test_sfm_on_the_example(sfm_workspace):
+    summary = read_summary(sfm_workspace)
+    names = sorted(p.name for p in EXAMPLE.glob("*.png"))
+    assert summary["images"] == len(names) == summary["registered"] == summary["views"]
+    assert summary["left_out"] == []
+    assert summary["sparse_points"] > 300
+    assert set(summary["seconds"]) == {"poses", "views"}
+    views = json.loads((sfm_workspace / "scene" / "views.json").read_text())
+    assert [v["name"] for v in views["views"]] == names
+    assert [v["id"] for v in views["views"]] == list(range(len(names)))
+    for view in views["views"]:
+        assert 0 < view["depth_min"] < view["depth_max"]
+        assert (sfm_workspace / "scene" / "images" / f"{view['id']:08d}.jpg").is_file()
+        assert (sfm_workspace / "scene" / "cams" / f"{view['id']:08d}_cam.txt").is_file()
+    pairs = read_pair(sfm_workspace / "scene" / "pair.txt")
+    # neighbours on the ring are the best sources: view k's best source is k - 1 or k + 1
+    for entry in pairs:
+        assert entry.sources and abs(entry.sources[0] - entry.ref) == 1
+
+
+@pytest.mark.slow
+def test_sfm_resumes_and_redoes_from_a_stage(sfm_workspace, tmp_path):
+    workspace = tmp_path / "ws"
+    shutil.copytree(sfm_workspace, workspace)
+    poses_time = (workspace / "poses.npz").stat().st_mtime_ns
+    pair_time = (workspace / "scene" / "pair.txt").stat().st_mtime_ns
+    again = run_cli("sfm", EXAMPLE, "--workspace", workspace)
+    assert again.exit_code == 0, again.output
+    assert "done earlier" in again.output
+    assert (workspace / "poses.npz").stat().st_mtime_ns == poses_time
+    assert (workspace / "scene" / "pair.txt").stat().st_mtime_ns == pair_time
+    redo = run_cli("sfm", EXAMPLE, "--workspace", workspace, "--from", "views", "--num-sources", "3")
+    assert redo.exit_code == 0, redo.output
+    assert (workspace / "poses.npz").stat().st_mtime_ns == poses_time
+    assert all(len(e.sources) <= 3 for e in read_pair(workspace / "scene" / "pair.txt"))
+    # other photos into the same workspace: refused, nothing changed
+    result = run_cli("sfm", tmp_path, "--workspace", workspace)
+    assert_one_line_error(result, "made from the photos in")
+
+
+class InterruptDepth(Progress):
+    """Stands for a Ctrl-C after the first few depth maps."""
+
+    def __init__(self, after: int):
+        self.after = after
+
+    def update(self, stage, done=None, total=None, note=""):
+        if stage == "depth" and done == self.after:
+            raise KeyboardInterrupt
+
+
+@pytest.mark.slow
+def test_reconstruct_the_example_end_to_end(sfm_workspace, weights, tmp_path):
+    """Depth (interrupted, then resumed), fusion and mesh on top of the example's poses, then a
+    run that finds everything done and one that redoes the fusion with another threshold."""
+    workspace = tmp_path / "ws"
+    shutil.copytree(sfm_workspace, workspace)
+    options = PipelineOptions(depth=DepthStageOptions(weights=weights, device="cpu", num_views=3, max_width=192,
+                                                      max_height=128))
+    with pytest.raises(KeyboardInterrupt):
+        run_pipeline(workspace, EXAMPLE, options, progress=InterruptDepth(after=3))
+    assert read_summary(workspace)["stages"]["depth"]["status"] == "running"
+    first_maps = sorted((workspace / "depth" / "depth_est").glob("*.pfm"))
+    assert len(first_maps) == 3
+    first_times = [p.stat().st_mtime_ns for p in first_maps]
+
+    args = ["reconstruct", EXAMPLE, "--workspace", workspace, "--weights", weights, "--max-width", "192",
+            "--max-height", "128", "--num-views", "3", "--device", "cpu"]
+    result = run_cli(*args)
+    assert result.exit_code == 0, result.output
+    assert [p.stat().st_mtime_ns for p in first_maps] == first_times  # resumed, not redone
+    summary = read_summary(workspace)
+    assert summary["registered"] == summary["images"] == 8
+    assert summary["stages"]["depth"]["details"]["views_written"] == 5
+    assert set(summary["seconds"]) == {"poses", "views", "depth", "fusion", "mesh"}
+    cloud = read_ply(workspace / summary["outputs"]["cloud"])
+    assert summary["points"] == len(cloud["points"]) > 100
+    assert (workspace / summary["outputs"]["mesh"]).is_file() and summary["mesh"]["faces"] > 0
+    assert (workspace / "contact_sheet.png").is_file()
+    assert len(list((workspace / "depth" / "depth_est").glob("*.pfm"))) == 8
+    cloud_time = (workspace / "fused.ply").stat().st_mtime_ns
+
+    again = run_cli(*args)
+    assert again.exit_code == 0 and again.output.count("done earlier") == 5, again.output
+    assert (workspace / "fused.ply").stat().st_mtime_ns == cloud_time
+
+    redo = run_cli(*args, "--from", "fusion", "--conf", "0.3")
+    assert redo.exit_code == 0, redo.output
+    assert [p.stat().st_mtime_ns for p in first_maps] == first_times
+    assert (workspace / "fused.ply").stat().st_mtime_ns != cloud_time
+    assert read_summary(workspace)["points"] > summary["points"]

@@ -1,0 +1,142 @@
+"""Structure from motion with the real pycolmap on a few Middlebury dino photos."""
+
+from __future__ import annotations
+
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+
+from etmvs_cli.errors import InputError, ReconstructionError
+from etmvs_cli.geometry.alignment import pose_errors
+from etmvs_cli.io.colmap import read_colmap_model
+from etmvs_cli.io.middlebury import read_par
+from etmvs_cli.sfm import (
+    SfmOptions,
+    choose_matcher,
+    looks_like_video,
+    merge_into,
+    run_sfm,
+    scan_images,
+)
+
+#: Six neighbouring views of the dino ring (about 23 degrees apart).
+SUBSET = [f"dinoSR{i:04d}.png" for i in range(7, 13)]
+
+
+def write_noise_images(folder, count, size=(320, 240), seed=0):
+    rng = np.random.default_rng(seed)
+    folder.mkdir(parents=True, exist_ok=True)
+    for i in range(count):
+        cv2.imwrite(str(folder / f"noise{i}.png"), rng.integers(0, 255, (size[1], size[0], 3), dtype=np.uint8))
+
+
+def test_scan_images_lists_readable_images_and_ignores_other_files(tmp_path):
+    write_noise_images(tmp_path, 3)
+    (tmp_path / "notes.txt").write_text("not an image")
+    (tmp_path / "broken.jpg").write_bytes(b"\xff\xd8 truncated")
+    folder = scan_images(tmp_path)
+    assert folder.names == ["noise0.png", "noise1.png", "noise2.png"]
+    assert folder.sizes["noise0.png"] == (320, 240)
+    assert folder.unreadable == ["broken.jpg"]
+    assert folder.ignored == 1
+
+
+@pytest.mark.parametrize(
+    "make, expected",
+    [
+        (lambda d: None, "the folder is empty"),
+        (lambda d: (d / "a.txt").write_text("x"), "none of its 1 file"),
+        (lambda d: write_noise_images(d, 2), "only 2 readable"),
+    ],
+)
+def test_scan_images_says_what_is_wrong(tmp_path, make, expected):
+    folder = tmp_path / "photos"
+    folder.mkdir()
+    make(folder)
+    with pytest.raises(InputError, match=expected):
+        scan_images(folder)
+
+
+def test_scan_images_missing_folder(tmp_path):
+    with pytest.raises(InputError, match="no such folder"):
+        scan_images(tmp_path / "nowhere")
+
+
+def test_matcher_choice():
+    frames = [f"frame_{i:05d}.jpg" for i in range(150)]
+    photos = [f"IMG_{i}.jpg" for i in (3, 50, 51, 900)] * 40
+    assert looks_like_video(frames)
+    assert not looks_like_video(["a.jpg", "b.jpg", "c.jpg"])
+    assert not looks_like_video([f"{p}_{i}.jpg" for i, p in enumerate("abc")])
+    assert choose_matcher(SfmOptions(), frames) == "sequential"
+    assert choose_matcher(SfmOptions(), frames[:100]) == "exhaustive"
+    assert choose_matcher(SfmOptions(), photos) == "exhaustive"
+    assert choose_matcher(SfmOptions(matcher="sequential"), frames[:10]) == "sequential"
+    with pytest.raises(InputError):
+        SfmOptions(matcher="vocab").validate()
+
+
+@pytest.fixture(scope="module")
+def dino_sfm(dino_dir, tmp_path_factory):
+    """Structure from motion on six dino photos at their native 640 x 480, single-threaded (so
+    the result does not depend on thread timing)."""
+    photos = tmp_path_factory.mktemp("photos")
+    for name in SUBSET:
+        shutil.copy(dino_dir / name, photos / name)
+    out = tmp_path_factory.mktemp("sfm")
+    result = run_sfm(photos, out, SfmOptions(max_image_size=640, num_threads=1))
+    return result, out, photos
+
+
+@pytest.mark.slow
+def test_sfm_registers_the_dino_subset_close_to_the_calibration(dino_sfm, dino_dir):
+    result, _, _ = dino_sfm
+    assert result.registered == SUBSET and result.left_out == []
+    assert result.points > 200
+    model = read_colmap_model(result.model_dir, result.image_dir)
+    assert model.names == SUBSET
+    assert all((result.image_dir / name).is_file() for name in SUBSET)
+    truth = {c.name: c for c in read_par(dino_dir / "dinoSR_par.txt")}
+    errors = pose_errors(
+        model.names, model.extrinsics[:, :3, :3], model.extrinsics[:, :3, 3],
+        np.array([truth[n].R for n in model.names]), np.array([truth[n].t for n in model.names]),
+    )
+    # the calibration's principal point is 40 px off the image centre SfM assumes: about 0.7 deg
+    assert errors.rotation_deg.max() < 3.0
+    assert errors.center_error.max() < 0.03
+    # the focal length self-calibrates to within 5% of the calibrated 3310-3325 px
+    assert abs(result.focal_lengths[0] - 3318) / 3318 < 0.05
+
+
+@pytest.mark.slow
+def test_merge_into_places_a_partial_model(dino_sfm):
+    """Split the reconstruction into two overlapping partial models, move one by a known
+    similarity, and check the merge puts its cameras back where they were."""
+    import pycolmap
+
+    result, out, _ = dino_sfm
+    full = pycolmap.Reconstruction(out / "sparse")
+    ids = sorted(full.reg_image_ids())
+    first, second = pycolmap.Reconstruction(full), pycolmap.Reconstruction(full)
+    for image_id in ids[4:]:
+        first.deregister_frame(first.images[image_id].frame_id)
+    for image_id in ids[:3]:
+        second.deregister_frame(second.images[image_id].frame_id)
+    moved = pycolmap.Sim3d(0.37, pycolmap.Rotation3d(np.array([0.3, -1.1, 0.4])), np.array([5.0, -2.0, 1.0]))
+    second.transform(moved)
+    placed = merge_into(first, second, out / "database.db")
+    assert placed is not None and sorted(placed) == ids[4:]
+    for image_id, (rotation, translation) in placed.items():
+        original = full.images[image_id].cam_from_world().matrix()
+        np.testing.assert_allclose(rotation, original[:, :3], atol=1e-3)
+        centre = -rotation.T @ translation
+        np.testing.assert_allclose(centre, -original[:, :3].T @ original[:, 3], atol=1e-3 * np.abs(centre).max())
+
+
+@pytest.mark.slow
+def test_sfm_on_photos_that_do_not_overlap(tmp_path):
+    write_noise_images(tmp_path / "noise", 4, seed=3)
+    with pytest.raises(ReconstructionError, match="registered 0 of 4"):
+        run_sfm(tmp_path / "noise", tmp_path / "sfm", SfmOptions(num_threads=1))
