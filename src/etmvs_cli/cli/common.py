@@ -40,7 +40,7 @@ def reports_errors(func: F) -> F:
         except EtmvsError as exc:
             fail(str(exc))
         except KeyboardInterrupt:
-            console.print("[yellow]interrupted[/]: finished outputs are kept; run again to resume")
+            console.print("[yellow]interrupted[/]: files already finished are kept, nothing is left half-written")
             sys.exit(130)
 
     return wrapper  # type: ignore[return-value]
@@ -74,3 +74,17 @@ def progress_bar() -> Progress:
         console=console,
         transient=False,
     )
+
+
+def parse_size(value: str | None, option: str) -> tuple[int, int] | None:
+    """``"512x640"`` (height x width) -> ``(512, 640)``; ``None`` or ``""`` -> ``None``."""
+    if value is None or not value.strip():
+        return None
+    parts = value.lower().replace(",", "x").split("x")
+    try:
+        height, width = (int(p) for p in parts)
+    except ValueError:
+        fail(f"{option}: expected HEIGHTxWIDTH such as 512x640, got {value!r}")
+    if height < 1 or width < 1:
+        fail(f"{option}: both sides must be positive, got {value!r}")
+    return height, width

@@ -1,1 +1,90 @@
-"""Command module (filled in by its own issue)."""
+"""``etmvs fuse``: depth maps of a workspace -> coloured point cloud (and a mesh)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from etmvs_cli.cli.app import app
+from etmvs_cli.cli.common import console, parse_int_list, progress_bar, reports_errors
+from etmvs_cli.errors import InputError
+from etmvs_cli.fusion import FusionOptions, FusionResult, ViewStats, fuse_workspace
+from etmvs_cli.fusion.mesh import MESH_SUFFIXES, MeshOptions, mesh_point_cloud
+
+
+@app.command("fuse")
+@reports_errors
+def fuse(
+    workspace: Annotated[Path, typer.Argument(
+        help="Folder in the test-output layout (cams/, images/, depth_est/, confidence/, pair.txt), "
+             "as `etmvs depth` writes it.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Point cloud to write (binary PLY).")],
+    method: Annotated[str, typer.Option(
+        "--method", help="dynamic: dynamic-check fusion (the published DTU numbers); "
+                         "pcd: fixed thresholds (see --min-views).")] = "dynamic",
+    conf: Annotated[Optional[float], typer.Option(
+        "--conf", help="Keep pixels with confidence above this (default 0.55 for dynamic, 0.9 for pcd).")] = None,
+    views: Annotated[Optional[str], typer.Option(
+        "--views", help="Comma-separated reference views to fuse (default: all of pair.txt).")] = None,
+    device: Annotated[str, typer.Option("--device", help="auto, cpu or cuda.")] = "auto",
+    min_views: Annotated[Optional[int], typer.Option(
+        "--min-views", help="pcd: sources that must agree (default 5; the original MVSNet rule uses 3).")] = None,
+    max_reproj_px: Annotated[Optional[float], typer.Option(
+        "--max-reproj-px", help="pcd: largest reprojection error in pixels (default 0.25; MVSNet: 1).")] = None,
+    max_rel_depth: Annotated[Optional[float], typer.Option(
+        "--max-rel-depth", help="pcd: largest relative depth difference (default 0.001; MVSNet: 0.01).")] = None,
+    normals: Annotated[str, typer.Option(
+        "--normals", help="open3d: plane fit to nearest points; depth: from the depth maps (faster on "
+                          "large scenes); none.")] = "open3d",
+    mesh: Annotated[Optional[Path], typer.Option(
+        "--mesh", help=f"Also write a Poisson mesh here ({', '.join(MESH_SUFFIXES)}).")] = None,
+    mesh_depth: Annotated[int, typer.Option("--mesh-depth", help="Octree depth of the Poisson solve.")] = 9,
+    mesh_trim: Annotated[float, typer.Option(
+        "--mesh-trim", help="Drop mesh vertices whose Poisson density is below this quantile.")] = 0.02,
+    save_masks: Annotated[bool, typer.Option(
+        "--save-masks", help="Write photometric / geometric / final mask PNGs per view to <out stem>_masks/.")] = False,
+) -> None:
+    """Fuse depth maps into a coloured point cloud with normals; statistics go to <out stem>.stats.json."""
+    if out.suffix.lower() != ".ply":
+        raise InputError("the point cloud is written as PLY; give --out a .ply name", out)
+    if mesh is not None and mesh.suffix.lower() not in MESH_SUFFIXES:
+        raise InputError(f"mesh format must be one of {', '.join(MESH_SUFFIXES)}", mesh)
+    if mesh is not None and normals == "none":
+        raise InputError("--mesh needs normals; drop --normals none")
+    mesh_options = MeshOptions(depth=mesh_depth, density_quantile=mesh_trim)
+    mesh_options.validate()
+    options = FusionOptions(method=method, conf=conf, views=parse_int_list(views, "--views"), device=device,
+                            min_views=min_views, max_reproj_px=max_reproj_px, max_rel_depth=max_rel_depth,
+                            normals=normals, save_masks=save_masks)
+    options.validate()
+
+    result = _fuse_with_progress(workspace, out, options)
+    console.print(f"[green]wrote[/] {result.ply_path} ({result.num_points:,} points from {len(result.views)} views, "
+                  f"{result.seconds['total']:.1f} s); statistics in {result.stats_path}")
+    if result.mask_dir is not None:
+        console.print(f"masks in {result.mask_dir}")
+    if mesh is not None:
+        with console.status("meshing (screened Poisson)"):
+            meshed = mesh_point_cloud(result.points, result.normals, result.colors, mesh, mesh_options)
+        console.print(f"[green]wrote[/] {meshed.path} ({meshed.num_vertices:,} vertices, "
+                      f"{meshed.num_triangles:,} triangles; {meshed.trimmed_vertices:,} low-density vertices trimmed)")
+
+
+def _fuse_with_progress(workspace: Path, out: Path, options: FusionOptions) -> FusionResult:
+    """Run the fusion with a per-view progress bar on a terminal (none when output is redirected)."""
+    if not console.is_terminal:
+        return fuse_workspace(workspace, out, options)
+    with progress_bar() as bar:
+        task = bar.add_task("fusing views", total=None)
+
+        def on_view(done: int, total: int, stats: ViewStats) -> None:
+            bar.update(task, completed=done, total=total,
+                       description=f"fusing views (view {stats.view}: {stats.points:,} points)")
+
+        try:
+            return fuse_workspace(workspace, out, options, progress=on_view)
+        except BaseException:
+            bar.live.transient = True  # on failure leave only the error line behind
+            raise

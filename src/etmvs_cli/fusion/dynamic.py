@@ -1,0 +1,93 @@
+"""Dynamic-check fusion (D2HC style): the rule behind the published DTU numbers.
+
+For levels i = 1..10 a source agrees with a reference pixel at level i when its round trip lands
+within ``i / 2`` pixels and ``log10(max(i, 1.05)) / 1000`` relative depth. The pixel passes
+when, for some i, at least i sources agree at level i: one very close source suffices, looser
+agreement needs more witnesses. Its depth is the mean of its own and of the sources agreeing at
+the loosest level, except where the confidence exceeds 0.75, where its own depth is kept.
+
+Both thresholds grow with i, so "agrees at level i" holds for every i from a source's smallest
+passing level on. The check therefore computes that level once per source and pixel and counts
+levels per pixel, instead of evaluating ten masks.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from etmvs_cli.errors import InputError
+from etmvs_cli.fusion.consistency import Consistency
+
+
+@dataclass(frozen=True)
+class DynamicCheck:
+    levels: int = 10
+    keep_reference_above: float | None = 0.75
+
+    name = "dynamic"
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.levels <= 60:
+            raise InputError(f"dynamic check levels must be in 1..60, got {self.levels}")
+
+    def thresholds(self) -> list[tuple[float, float]]:
+        """``(max pixel distance, max relative depth difference)`` of levels 1..``levels``."""
+        return [(i / 2, math.log10(max(i, 1.05)) / 1000) for i in range(1, self.levels + 1)]
+
+    def agreement_level(self, dist: Tensor, rel: Tensor) -> Tensor:
+        """Smallest level, 0-based, at which each source agrees; ``levels`` where none; (S, N) int32.
+
+        Distance: ``dist < i / 2`` holds from ``i - 1 = floor(2 dist)`` on. Depth: with
+        ``g = 10 ** (1000 rel)``, ``rel < log10(max(i, 1.05)) / 1000`` holds from ``i - 1 = 0``
+        when ``g < 1.05`` and from ``i - 1 = floor(g)`` otherwise. The level is the floor of the
+        larger of ``2 dist`` and that ``g`` (floor is monotone, and the int32 cast of a
+        non-negative number is its floor). NaN counts as no agreement.
+        """
+        growth = (rel * (1000.0 * math.log2(10.0))).exp2_()
+        growth.masked_fill_(growth < 1.05, 0.0)
+        level = torch.maximum(dist * 2.0, growth, out=growth)
+        return torch.fmin(level, torch.tensor(float(self.levels), device=dist.device), out=level).to(torch.int32)
+
+    def check(self, dist: Tensor, rel: Tensor) -> Consistency:
+        """``dist``, ``rel`` (S, N) -> pixels with, for some i, at least i sources agreeing at level i."""
+        level = self.agreement_level(dist, rel)
+        geometric, used_count = _witness_test(level, self.levels)
+        return Consistency(geometric=geometric, used=level < self.levels, used_count=used_count)
+
+    def describe(self) -> dict:
+        return {"name": self.name, "levels": [{"max_reproj_px": px, "max_rel_depth": rel}
+                                              for px, rel in self.thresholds()],
+                "keep_reference_above": self.keep_reference_above}
+
+
+_FIELD_BITS = 5  # a count of at most 15 plus a carry bit
+
+
+def _witness_test(level: Tensor, levels: int) -> tuple[Tensor, Tensor]:
+    """For ``level`` (S, N) int32 in 0..levels: does some k in 1..levels have at
+    least k sources with ``level < k``? Returns that (N,) bool and ``(level < levels).sum(0)``.
+
+    Counting per level would take ``levels`` passes over (S, N). Instead each source adds, in
+    one int64 per pixel, 1 to a 5-bit field for every k with ``level < k`` (a table lookup),
+    so one sum over sources gives all the counts; adding ``16 - k`` to field k then sets its
+    top bit exactly where the count reaches k. Needs S <= 15; otherwise counts level by level.
+    """
+    num_sources = level.shape[0]
+    if num_sources > 15 or levels * _FIELD_BITS > 62:
+        counts = torch.stack([(level < k).sum(0) for k in range(1, levels + 1)])  # (levels, N)
+        witnesses = torch.arange(1, levels + 1, device=level.device)[:, None]
+        return (counts >= witnesses).any(0), counts[-1]
+    field = [1 << (_FIELD_BITS * (k - 1)) for k in range(1, levels + 1)]  # field of k = 1..levels
+    contribution = torch.tensor([sum(field[k - 1] for k in range(lvl + 1, levels + 1)) for lvl in range(levels + 1)],
+                                dtype=torch.int64, device=level.device)  # level -> its fields
+    lookup = contribution.index_select(0, level.view(-1))
+    counts = lookup.view(num_sources, -1).sum(0)  # (N,) packed counts
+    bias = sum((16 - k) * field[k - 1] for k in range(1, levels + 1))
+    top_bits = sum(16 * f for f in field)
+    geometric = ((counts + bias) & top_bits) != 0
+    used_count = (counts >> (_FIELD_BITS * (levels - 1))) & 31
+    return geometric, used_count

@@ -1,0 +1,388 @@
+"""Depth-map fusion: per-view consistency checks, then one coloured point cloud.
+
+Views are processed one at a time (streaming): a view's depth map is checked against all of its
+``pair.txt`` sources at once, as tensors on the chosen device, in chunks of pixels, so the working
+memory does not grow with the number of views. Only pixels that pass the photometric test
+(confidence above the threshold) and have a positive depth are checked geometrically; the others
+could not be kept anyway.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from torch import Tensor
+
+from etmvs_cli.device import resolve_device
+from etmvs_cli.errors import EmptyResultError, InputError
+from etmvs_cli.fusion.consistency import ConsistencyRule, average_depth
+from etmvs_cli.fusion.dynamic import DynamicCheck
+from etmvs_cli.fusion.normals import depth_map_normals, estimate_normals
+from etmvs_cli.fusion.pcd import FixedThresholdCheck
+from etmvs_cli.fusion.workspace import FusionWorkspace
+from etmvs_cli.geometry.reprojection import (
+    pixels_to_world,
+    reproject_through_sources,
+    reprojection_errors,
+    round_trip_cameras,
+)
+from etmvs_cli.io.atomic import atomic_path, write_text_atomic
+from etmvs_cli.io.ply import write_ply
+
+METHODS = ("dynamic", "pcd")
+DEFAULT_CONF = {"dynamic": 0.55, "pcd": 0.9}
+NORMALS = ("open3d", "depth", "none")
+PCD_DEFAULTS = {"min_views": 5, "max_reproj_px": 0.25, "max_rel_depth": 0.001}
+
+
+@dataclass
+class FusionOptions:
+    """How to fuse. ``None`` thresholds take the method's defaults.
+
+    - ``method``: ``"dynamic"`` (the published DTU rule) or ``"pcd"`` (fixed thresholds).
+    - ``conf``: photometric threshold, keep ``confidence > conf`` (0.55 dynamic, 0.9 pcd).
+    - ``views``: reference views to fuse (default: every view of ``pair.txt``); their sources
+      are always all the ``pair.txt`` sources.
+    - ``min_views``, ``max_reproj_px``, ``max_rel_depth``: the pcd rule (5, 0.25, 0.001; the
+      original MVSNet rule is 3, 1, 0.01); not used by ``dynamic``.
+    - ``keep_reference_above``: dynamic only, confidence above which a pixel keeps its own depth.
+    - ``normals``: ``"open3d"`` (plane fit to the ``normal_neighbours`` nearest fused points),
+      ``"depth"`` (from each view's depth map, much faster on large scenes) or ``"none"``;
+      meshing needs normals.
+    - ``save_masks``: write per-view mask PNGs (the geometric test then runs on every pixel).
+    - ``chunk_pairs``: pixel-source pairs per tensor batch (a few MB of float32, so that the
+      intermediates stay in cache); ``cache_views``: depth maps kept on the device.
+    """
+
+    method: str = "dynamic"
+    conf: float | None = None
+    views: list[int] | None = None
+    device: str = "auto"
+    min_views: int | None = None
+    max_reproj_px: float | None = None
+    max_rel_depth: float | None = None
+    keep_reference_above: float | None = 0.75
+    normals: str = "open3d"
+    normal_neighbours: int = 20
+    save_masks: bool = False
+    write_stats: bool = True
+    chunk_pairs: int = 1 << 17
+    cache_views: int = 24
+
+    def confidence_threshold(self) -> float:
+        return DEFAULT_CONF[self.method] if self.conf is None else float(self.conf)
+
+    def rule(self) -> ConsistencyRule:
+        """The consistency rule these options describe; :class:`InputError` when they disagree."""
+        if self.method not in METHODS:
+            raise InputError(f"--method must be one of {', '.join(METHODS)}, got {self.method!r}")
+        pcd_values = {"min_views": self.min_views, "max_reproj_px": self.max_reproj_px,
+                      "max_rel_depth": self.max_rel_depth}
+        if self.method == "pcd":
+            chosen = {k: PCD_DEFAULTS[k] if v is None else v for k, v in pcd_values.items()}
+            return FixedThresholdCheck(**chosen)
+        given = [f"--{k.replace('_', '-')}" for k, v in pcd_values.items() if v is not None]
+        if given:
+            raise InputError(f"{', '.join(given)} only apply to --method pcd")
+        return DynamicCheck(keep_reference_above=self.keep_reference_above)
+
+    def validate(self) -> None:
+        self.rule()
+        conf = self.confidence_threshold()
+        if not np.isfinite(conf):
+            raise InputError(f"--conf must be a number, got {conf}")
+        if self.normals not in NORMALS:
+            raise InputError(f"--normals must be one of {', '.join(NORMALS)}, got {self.normals!r}")
+        if self.chunk_pairs < 1 or self.cache_views < 1 or self.normal_neighbours < 3:
+            raise InputError("chunk_pairs and cache_views must be positive, normal_neighbours at least 3")
+
+
+@dataclass
+class ViewStats:
+    """What fusion did with one reference view.
+
+    ``photometric``: share of the view's pixels with a positive depth and ``confidence > conf``;
+    ``geometric``: share of those that also pass the geometric test; ``final``: share of all
+    pixels kept (= photometric x geometric); ``points``: how many.
+    """
+
+    view: int
+    sources: int
+    width: int
+    height: int
+    photometric: float
+    geometric: float
+    final: float
+    points: int
+    seconds: float
+
+
+@dataclass
+class FusedCloud:
+    """Fused points in memory: ``points`` (N, 3) float32, ``colors`` (N, 3) uint8 RGB,
+    ``normals`` (N, 3) when computed from the depth maps, per-view stats, and ``centres`` (V, 3)
+    the camera centre of each fused view (in the order of ``views``)."""
+
+    points: np.ndarray
+    colors: np.ndarray
+    normals: np.ndarray | None
+    views: list[ViewStats]
+    centres: np.ndarray
+
+    @property
+    def num_points(self) -> int:
+        return len(self.points)
+
+    @property
+    def viewpoints(self) -> np.ndarray:
+        """(N, 3) float32: the centre of the camera each point came from."""
+        return np.repeat(self.centres, [v.points for v in self.views], axis=0)
+
+
+@dataclass
+class FusionResult:
+    """What :func:`fuse_workspace` wrote and found."""
+
+    ply_path: Path
+    stats_path: Path | None
+    mask_dir: Path | None
+    views: list[ViewStats]
+    points: np.ndarray
+    colors: np.ndarray
+    normals: np.ndarray | None
+    seconds: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def num_points(self) -> int:
+        return len(self.points)
+
+
+ProgressCallback = Callable[[int, int, ViewStats], None]
+
+
+def stats_path_for(ply_path: str | Path) -> Path:
+    """``cloud.ply`` -> ``cloud.stats.json`` beside it."""
+    ply_path = Path(ply_path)
+    return ply_path.with_name(ply_path.stem + ".stats.json")
+
+
+def mask_dir_for(ply_path: str | Path) -> Path:
+    """``cloud.ply`` -> ``cloud_masks/`` beside it."""
+    ply_path = Path(ply_path)
+    return ply_path.with_name(ply_path.stem + "_masks")
+
+
+def fuse_workspace(
+    workspace: str | Path,
+    out_ply: str | Path,
+    options: FusionOptions | None = None,
+    progress: ProgressCallback | None = None,
+) -> FusionResult:
+    """Fuse a workspace into ``out_ply`` (binary PLY: x, y, z, normals, red, green, blue).
+
+    Also writes ``<stem>.stats.json`` beside it (unless ``options.write_stats`` is off) and, with
+    ``options.save_masks``, ``<stem>_masks/%08d_{photo,geo,final}.png``. Raises
+    :class:`InputError` for bad input and :class:`EmptyResultError` when no point passes; in
+    both cases no PLY is written. ``progress(done, total, view_stats)`` is called after each view.
+    """
+    options = options or FusionOptions()
+    out_ply = Path(out_ply)
+    started = time.perf_counter()
+    mask_dir = mask_dir_for(out_ply) if options.save_masks else None
+    cloud = fuse_cloud(workspace, options, progress=progress, mask_dir=mask_dir)
+    fused_at = time.perf_counter()
+    if cloud.num_points == 0:
+        raise EmptyResultError(explain_empty(cloud.views, options))
+    normals = cloud.normals
+    if options.normals == "open3d":
+        normals = estimate_normals(cloud.points, cloud.viewpoints, options.normal_neighbours)
+    normals_at = time.perf_counter()
+    write_ply(out_ply, cloud.points, colors=cloud.colors, normals=normals)
+    written_at = time.perf_counter()
+    seconds = {"fusion": fused_at - started, "normals": normals_at - fused_at,
+               "write": written_at - normals_at, "total": written_at - started}
+    stats_path = stats_path_for(out_ply) if options.write_stats else None
+    if stats_path is not None:
+        write_text_atomic(stats_path, json.dumps(_stats_document(workspace, out_ply, cloud, options, seconds),
+                                                 indent=2) + "\n")
+    return FusionResult(ply_path=out_ply, stats_path=stats_path, mask_dir=mask_dir, views=cloud.views,
+                        points=cloud.points, colors=cloud.colors, normals=normals, seconds=seconds)
+
+
+def fuse_cloud(
+    workspace: str | Path,
+    options: FusionOptions | None = None,
+    progress: ProgressCallback | None = None,
+    mask_dir: Path | None = None,
+) -> FusedCloud:
+    """Run the consistency checks of every reference view; return the points in memory."""
+    options = options or FusionOptions()
+    options.validate()
+    rule = options.rule()
+    conf = options.confidence_threshold()
+    device = resolve_device(options.device)
+    ws = FusionWorkspace(workspace, device, cache_size=options.cache_views)
+    views = ws.views if options.views is None else list(options.views)
+    unknown = [v for v in views if v not in ws.pairs]
+    if unknown:
+        raise InputError(f"view {unknown[0]} is not listed in pair.txt", ws.root / "pair.txt")
+    if not views:
+        raise InputError("no view to fuse (--views is empty)")
+
+    points, colors, centres, normals, stats = [], [], [], [], []
+    for done, view in enumerate(views, start=1):
+        started = time.perf_counter()
+        fused = _fuse_view(ws, view, rule, conf, options, mask_dir)
+        points.append(fused.points)
+        colors.append(fused.colors)
+        normals.append(fused.normals)
+        centres.append(fused.centre)
+        view_stats = ViewStats(seconds=time.perf_counter() - started, **fused.stats)
+        stats.append(view_stats)
+        if progress is not None:
+            progress(done, len(views), view_stats)
+    return FusedCloud(points=np.concatenate(points), colors=np.concatenate(colors),
+                      normals=np.concatenate(normals) if options.normals == "depth" else None, views=stats,
+                      centres=np.stack(centres))
+
+
+@dataclass
+class _ViewPoints:
+    points: np.ndarray
+    colors: np.ndarray
+    normals: np.ndarray | None
+    centre: np.ndarray
+    stats: dict
+
+
+def _fuse_view(ws: FusionWorkspace, view: int, rule: ConsistencyRule, conf_threshold: float,
+               options: FusionOptions, mask_dir: Path | None) -> _ViewPoints:
+    device = ws.device
+    depth = ws.depth(view)
+    confidence = ws.confidence(view)
+    cam = ws.camera(view)
+    height, width = depth.shape
+    sources = ws.sources(view)
+
+    valid = depth > 0
+    photometric = valid & (confidence > conf_threshold)
+    candidates = valid if mask_dir is not None else photometric
+    geometric, fused_depth = _check_geometry(ws, view, sources, depth.flatten(), confidence.flatten(),
+                                             candidates.flatten(), rule, options.chunk_pairs)
+    geometric = geometric.view(height, width)
+    final = photometric & geometric
+
+    final_flat = final.flatten().nonzero().squeeze(1)
+    row = torch.div(final_flat, width, rounding_mode="floor")
+    pixels = torch.stack((final_flat - row * width, row)).to(torch.float32)
+    intrinsic = torch.from_numpy(cam.intrinsic).to(device, torch.float64)
+    extrinsic = torch.from_numpy(cam.extrinsic).to(device, torch.float64)
+    world = pixels_to_world(pixels, fused_depth[final_flat], intrinsic, extrinsic).T.cpu().numpy()
+    normals = None
+    if options.normals == "depth":
+        normals = depth_map_normals(fused_depth.view(height, width), intrinsic, extrinsic, final_flat).cpu().numpy()
+    final_np = final.cpu().numpy()
+    image = ws.image(view, height, width)
+    centre = np.linalg.inv(cam.extrinsic.astype(np.float64))[:3, 3].astype(np.float32)
+
+    if mask_dir is not None:
+        _write_masks(mask_dir, view, {"photo": photometric, "geo": geometric & valid, "final": final})
+
+    num_photometric = int(photometric.sum())
+    num_final = len(world)
+    stats = {"view": view, "sources": len(sources), "width": width, "height": height,
+             "photometric": num_photometric / (width * height),
+             "geometric": num_final / num_photometric if num_photometric else 0.0,
+             "final": num_final / (width * height), "points": num_final}
+    return _ViewPoints(points=world, colors=image[final_np], normals=normals, centre=centre, stats=stats)
+
+
+def _check_geometry(ws: FusionWorkspace, view: int, sources: list[int], depth: Tensor, confidence: Tensor,
+                    candidates: Tensor, rule: ConsistencyRule, chunk_pairs: int) -> tuple[Tensor, Tensor]:
+    """Geometric test of the ``candidates`` pixels of one view against all its sources.
+
+    ``depth``, ``confidence``, ``candidates`` flattened (H W,) -> ``geometric`` (H W,) bool and
+    the fused depth (H W,) (the view's own depth where not averaged).
+    """
+    geometric = torch.zeros_like(candidates)
+    fused_depth = depth.clone()
+    if not sources:
+        return geometric, fused_depth
+    width = ws.depth(view).shape[1]
+    src_depths = [ws.depth(s) for s in sources]
+    src_cams = [ws.camera(s) for s in sources]
+    device = depth.device
+    ref_cam = ws.camera(view)
+    cameras = round_trip_cameras(
+        torch.from_numpy(ref_cam.intrinsic).to(device), torch.from_numpy(ref_cam.extrinsic).to(device),
+        torch.from_numpy(np.stack([c.intrinsic for c in src_cams])).to(device),
+        torch.from_numpy(np.stack([c.extrinsic for c in src_cams])).to(device),
+        [tuple(d.shape) for d in src_depths])
+    # one (S, H, W) batch when the sizes agree: grid_sample then runs over the sources in parallel
+    same_size = all(d.shape == src_depths[0].shape for d in src_depths)
+    maps = torch.stack(src_depths) if same_size else src_depths
+    chunk_pixels = max(chunk_pairs // len(sources), 256)
+    keep_own = rule.keep_reference_above
+    index = candidates.nonzero().squeeze(1)
+    row = torch.div(index, width, rounding_mode="floor")
+    pixels = torch.stack((index - row * width, row)).to(depth.dtype)  # (2, M) candidate pixels
+    cand_depth = depth[index]
+    passed = torch.zeros_like(cand_depth, dtype=torch.bool)
+    averaged = cand_depth.clone()
+    for start in range(0, len(index), chunk_pixels):
+        part = slice(start, start + chunk_pixels)
+        ref_pixels, ref_depth = pixels[:, part], cand_depth[part]
+        trip = reproject_through_sources(ref_pixels, ref_depth, cameras, maps)
+        dist, rel = reprojection_errors(trip, ref_pixels, ref_depth)
+        consistency = rule.check(dist, rel)
+        passed[part] = consistency.geometric
+        averaged[part] = average_depth(ref_depth, trip.depth, consistency)
+    if keep_own is not None:
+        averaged = torch.where(confidence[index] > keep_own, cand_depth, averaged)
+    geometric[index] = passed
+    fused_depth[index] = averaged
+    return geometric, fused_depth
+
+
+def _write_masks(mask_dir: Path, view: int, masks: dict[str, Tensor]) -> None:
+    mask_dir.mkdir(parents=True, exist_ok=True)
+    for name, mask in masks.items():
+        path = mask_dir / f"{view:08d}_{name}.png"
+        with atomic_path(path) as tmp:
+            if not cv2.imwrite(str(tmp), mask.cpu().numpy().astype(np.uint8) * 255):
+                raise InputError("cannot write mask image", path)
+
+
+def explain_empty(views: list[ViewStats], options: FusionOptions) -> str:
+    """One line saying which test removed every point, and what to try."""
+    conf = options.confidence_threshold()
+    pixels = sum(v.width * v.height for v in views)
+    photometric = sum(round(v.photometric * v.width * v.height) for v in views)
+    if photometric == 0:
+        return (f"no point passed: the photometric test (confidence > {conf:g}) removed all {pixels} pixels "
+                f"of {len(views)} views (or no depth is positive); try a lower --conf")
+    return (f"no point passed: {photometric} pixels passed the photometric test (confidence > {conf:g}) but "
+            f"the geometric test ({options.method}) removed all of them; check that cams/ and pair.txt "
+            f"belong to these depth maps, or try a lower --conf")
+
+
+def _stats_document(workspace, out_ply: Path, cloud: FusedCloud, options: FusionOptions,
+                    seconds: dict[str, float]) -> dict:
+    return {
+        "workspace": str(workspace),
+        "cloud": str(out_ply),
+        "method": options.method,
+        "conf": options.confidence_threshold(),
+        "rule": options.rule().describe(),
+        "num_points": cloud.num_points,
+        "num_views": len(cloud.views),
+        "seconds": {k: round(v, 4) for k, v in seconds.items()},
+        "views": [asdict(v) | {"seconds": round(v.seconds, 4)} for v in cloud.views],
+    }

@@ -1,0 +1,113 @@
+"""A coloured triangle mesh from a fused point cloud: open3d screened Poisson reconstruction.
+
+Poisson reconstruction closes the surface everywhere, also far from the data, where it
+invents a smooth "balloon". Each vertex comes with a density (how many points supported it);
+vertices below a low quantile of that density are removed, and so is anything outside the
+cloud's (slightly padded) bounding box. Vertex colours are interpolated from the points' colours.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+
+from etmvs_cli.errors import EmptyResultError, InputError
+from etmvs_cli.io.atomic import atomic_path
+from etmvs_cli.io.ply import read_ply
+
+MESH_SUFFIXES = (".ply", ".obj", ".off", ".stl", ".gltf", ".glb")
+
+
+@dataclass
+class MeshOptions:
+    """- ``depth``: octree depth of the Poisson solve (9: about 512 cells across the scene).
+    - ``density_quantile``: remove vertices whose density is below this quantile (0 keeps all).
+    - ``voxel_size``: thin the cloud on this grid first (scene units; None: use every point).
+    - ``crop``: remove vertices outside the cloud's bounding box padded by 2 % of its size.
+    """
+
+    depth: int = 9
+    density_quantile: float = 0.02
+    voxel_size: float | None = None
+    crop: bool = True
+
+    def validate(self) -> None:
+        if not 1 <= self.depth <= 16:
+            raise InputError(f"--mesh-depth must be in 1..16, got {self.depth}")
+        if not 0.0 <= self.density_quantile < 1.0:
+            raise InputError(f"--mesh-trim must be in [0, 1), got {self.density_quantile}")
+        if self.voxel_size is not None and not self.voxel_size > 0:
+            raise InputError(f"voxel size must be positive, got {self.voxel_size}")
+
+
+@dataclass
+class MeshResult:
+    path: Path
+    num_vertices: int
+    num_triangles: int
+    trimmed_vertices: int
+
+
+def poisson_mesh(points: np.ndarray, normals: np.ndarray, colors: np.ndarray | None = None,
+                 options: MeshOptions | None = None) -> tuple[o3d.geometry.TriangleMesh, int]:
+    """Screened Poisson mesh of ``points`` (N, 3) with ``normals`` (N, 3) and optional ``colors``
+    (N, 3) uint8 -> (mesh with per-vertex colours when given, number of vertices trimmed)."""
+    options = options or MeshOptions()
+    options.validate()
+    if len(points) < 4:
+        raise EmptyResultError(f"cannot mesh {len(points)} points (Poisson needs at least 4)")
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
+    cloud.normals = o3d.utility.Vector3dVector(np.asarray(normals, np.float64))
+    if colors is not None:
+        cloud.colors = o3d.utility.Vector3dVector(np.asarray(colors, np.float64) / 255.0)
+    if options.voxel_size is not None:
+        cloud = cloud.voxel_down_sample(options.voxel_size)
+    mesh, densities = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
+        cloud, depth=options.depth, scale=1.1, linear_fit=False)
+    densities = np.asarray(densities)
+    before = len(mesh.vertices)
+    if options.density_quantile > 0 and len(densities):
+        mesh.remove_vertices_by_mask(densities < np.quantile(densities, options.density_quantile))
+    if options.crop:
+        box = cloud.get_axis_aligned_bounding_box()
+        pad = 0.02 * np.max(box.get_extent())
+        mesh = mesh.crop(o3d.geometry.AxisAlignedBoundingBox(box.min_bound - pad, box.max_bound + pad))
+    mesh.remove_unreferenced_vertices()
+    mesh.remove_degenerate_triangles()
+    if len(mesh.triangles) == 0:
+        raise EmptyResultError("Poisson reconstruction left no triangle after trimming; try a lower --mesh-trim")
+    return mesh, before - len(mesh.vertices)
+
+
+def write_mesh(path: str | Path, mesh: o3d.geometry.TriangleMesh) -> None:
+    """Write ``mesh`` atomically; the format follows the suffix (binary for PLY)."""
+    path = Path(path)
+    if path.suffix.lower() not in MESH_SUFFIXES:
+        raise InputError(f"mesh format must be one of {', '.join(MESH_SUFFIXES)}", path)
+    with atomic_path(path) as tmp:
+        if not o3d.io.write_triangle_mesh(str(tmp), mesh, write_ascii=False, compressed=False,
+                                          print_progress=False):
+            raise InputError("cannot write mesh", path)
+
+
+def mesh_point_cloud(points: np.ndarray, normals: np.ndarray, colors: np.ndarray | None,
+                     out_path: str | Path, options: MeshOptions | None = None) -> MeshResult:
+    """Poisson-mesh points (see :func:`poisson_mesh`) and write the mesh to ``out_path``."""
+    out_path = Path(out_path)
+    if out_path.suffix.lower() not in MESH_SUFFIXES:
+        raise InputError(f"mesh format must be one of {', '.join(MESH_SUFFIXES)}", out_path)
+    mesh, trimmed = poisson_mesh(points, normals, colors, options)
+    write_mesh(out_path, mesh)
+    return MeshResult(path=out_path, num_vertices=len(mesh.vertices), num_triangles=len(mesh.triangles),
+                      trimmed_vertices=trimmed)
+
+
+def mesh_from_ply(cloud_path: str | Path, out_path: str | Path, options: MeshOptions | None = None) -> MeshResult:
+    """Mesh a fused PLY (it must have normals, as ``etmvs fuse`` writes them)."""
+    cloud = read_ply(cloud_path)
+    if "normals" not in cloud:
+        raise InputError("point cloud has no normals (fuse with normals to mesh it)", cloud_path)
+    return mesh_point_cloud(cloud["points"], cloud["normals"], cloud.get("colors"), out_path, options)
