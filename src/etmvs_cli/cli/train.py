@@ -1,1 +1,90 @@
-"""Command module (filled in by its own issue)."""
+"""``etmvs train``: train ET-MVSNet (the paper's recipe by default) or fine-tune a checkpoint."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from etmvs_cli.cli.app import app
+from etmvs_cli.cli.common import console, fail, parse_float_list, parse_size, progress_bar, reports_errors
+from etmvs_cli.training.trainer import TrainConfig, TrainProgress, resume, train
+
+
+@app.command("train")
+@reports_errors
+def train_command(
+    data: Path = typer.Argument(None, help="Training data folder (MVSNet layout with depth_gt/, DTU or BlendedMVS)."),
+    out: Path = typer.Option(Path("runs/train"), "--out", "-o", help="Run folder: config, log, checkpoints, curves."),
+    dataset: str = typer.Option("auto", "--dataset", help="Layout of the data: auto, mvsnet, dtu or blendedmvs."),
+    train_list: Path = typer.Option(None, "--train-list", help="Text file naming the training scenes, one a line."),
+    val_data: Path = typer.Option(None, "--val-data", help="Validation data folder (same layout kind)."),
+    val_list: Path = typer.Option(None, "--val-list", help="Text file naming the validation scenes."),
+    views: int = typer.Option(5, "--views", help="Views per sample: the reference and views-1 sources."),
+    image_size: str = typer.Option(None, "--image-size",
+                                   help="Training size HEIGHTxWIDTH, multiples of 64 (default: the stored size "
+                                        "rounded down to 64)."),
+    batch_size: int = typer.Option(4, "--batch-size", "-b", help="Samples per step (per process)."),
+    epochs: int = typer.Option(None, "--epochs",
+                               help="Epochs (default 15); the learning-rate milestones are in epochs."),
+    lr: float = typer.Option(1e-3, "--lr", help="Adam learning rate."),
+    warmup_steps: int = typer.Option(500, "--warmup-steps", help="Linear warm-up from lr/3 over this many steps."),
+    milestones: str = typer.Option("6,8,10,12", "--milestones", help="Epochs at which the rate is multiplied by --lr-decay."),
+    lr_decay: float = typer.Option(0.5, "--lr-decay", help="Factor applied at each milestone."),
+    max_minutes: float = typer.Option(None, "--max-minutes",
+                                      help="Stop training after this many minutes (the run's total); the schedule "
+                                           "is spread over whichever ends first, epochs or time."),
+    max_steps: int = typer.Option(None, "--max-steps", help="Stop after this many optimiser steps."),
+    init: Path = typer.Option(None, "--init", help="Start from this checkpoint (authors' format or ours): fine-tuning."),
+    resume_dir: Path = typer.Option(None, "--resume", help="Continue the run in this folder from its last.ckpt."),
+    device: str = typer.Option("auto", "--device", help="auto, cpu or cuda (torchrun: each process its own GPU)."),
+    amp: bool = typer.Option(False, "--amp", help="Mixed precision (bf16 autocast where supported, else fp16)."),
+    workers: int = typer.Option(4, "--workers", "-j", help="DataLoader worker processes."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the sample order and augmentations."),
+    robust: bool = typer.Option(True, "--robust/--no-robust",
+                                help="Robust training: random sources, random scene scale, colour jitter."),
+    log_every: int = typer.Option(20, "--log-every", help="Steps per log record (and per NaN check)."),
+    val_every: int = typer.Option(0, "--val-every", help="Validate every N steps (0: at each epoch end)."),
+    val_batches: int = typer.Option(25, "--val-batches", help="Batches per validation."),
+) -> None:
+    """Train ET-MVSNet on depth ground truth: cross entropy on every stage, Adam with warm-up and step decay."""
+    size = parse_size(image_size, "--image-size")
+    height, width = size if size else (None, None)
+    bar = progress_bar()
+    task = None
+
+    def on_progress(info: TrainProgress) -> None:
+        nonlocal task
+        if task is None:
+            task = bar.add_task("training", total=info.total_steps)
+        bar.update(task, completed=info.step,
+                   description=f"training  loss {info.loss:.3f}  lr {info.lr:.2e}  epoch {info.epoch:.2f}")
+
+    with bar:
+        if resume_dir is not None:
+            overrides = {"epochs": epochs, "max_minutes": max_minutes,
+                         "max_steps": max_steps, "device": device, "workers": workers, "amp": amp or None}
+            result = resume(resume_dir, overrides, on_progress)
+        else:
+            if data is None:
+                fail("give the training data folder (or --resume RUN_DIR)")
+            config = TrainConfig(
+                data=str(data), out=str(out), dataset=dataset, train_list=str(train_list) if train_list else None,
+                val_data=str(val_data) if val_data else None, val_list=str(val_list) if val_list else None,
+                views=views, height=height, width=width, robust=robust, batch_size=batch_size,
+                epochs=15 if epochs is None else epochs, lr=lr,
+                warmup_steps=warmup_steps, milestones=tuple(parse_float_list(milestones, "--milestones")),
+                lr_decay=lr_decay, max_minutes=max_minutes, max_steps=max_steps,
+                init=str(init) if init else None, device=device, amp=amp, workers=workers, seed=seed,
+                log_every=log_every, val_every=val_every, val_batches=val_batches)
+            result = train(config, on_progress)
+    if not result.main_process:
+        return
+    if result.first_loss is not None:
+        console.print(f"{result.steps} steps ({result.epochs:.2f} epochs, stopped: {result.stopped}); loss "
+                      f"{result.first_loss:.4f} -> {result.last_loss:.4f}; run folder {result.run_dir}")
+    if result.last_val:
+        v = result.last_val
+        console.print(f"validation: loss {v.get('loss', float('nan')):.4f}, within 1% "
+                      f"{v.get('within_1pct', float('nan')):.3f}, mean relative error {v.get('rel_error', float('nan')):.4f}")
+    console.print(f"weights: {result.run_dir / 'weights.ckpt'}")

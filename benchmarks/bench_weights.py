@@ -1,0 +1,241 @@
+"""Depth quality of trained weights against the untrained network and a classical plane sweep.
+
+Held-out synthetic scenes (rendered with a seed no training run uses, default 1000) give exact
+ground truth; per reference view every method gets the same five views, cameras and depth range:
+
+- ``trained``: ET-MVSNet with the weights under test (default: the bundled checkpoint);
+- ``untrained``: the same network freshly initialised (seed 0), what training starts from;
+- ``plane sweep``: the classical baseline, ZNCC over a 7 x 7 window of grey images, averaged
+  over the sources, 192 planes uniform in inverse depth over the same range, winner takes all.
+
+Reported: share of valid pixels within 1% (and 2%) of the true depth, mean relative error,
+and the ratios against the plane sweep. With ``--real DIR`` (an MVSNet-layout scene, e.g. the
+dino fixture), which has no ground-truth depth, each method's maps are also scored by
+multi-view agreement: the share of pixels whose depth reprojects through at least two of the
+first four sources within 1 pixel and 1% depth (the fusion check).
+
+    python benchmarks/bench_weights.py                       # bundled weights, 4 held-out scenes
+    python benchmarks/bench_weights.py --weights runs/x/weights.ckpt --scenes 8 --size 256x320
+    python benchmarks/bench_weights.py --real ../shared/reference/fixtures/scene_dino
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+
+def _parse() -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--weights", type=Path, default=None, help="checkpoint to test (default: bundled)")
+    parser.add_argument("--data", type=Path, default=None, help="held-out MVSNet-layout data with depth_gt/ "
+                        "(default: render --scenes scenes with --seed into a temporary folder)")
+    parser.add_argument("--scenes", type=int, default=4)
+    parser.add_argument("--views-per-scene", type=int, default=10)
+    parser.add_argument("--refs-per-scene", type=int, default=5, help="reference views scored per scene")
+    parser.add_argument("--seed", type=int, default=1000, help="render seed (training uses others)")
+    parser.add_argument("--size", default="128x192", help="HEIGHTxWIDTH of the held-out images (multiples of 64)")
+    parser.add_argument("--views", type=int, default=5, help="views per depth map (reference + sources)")
+    parser.add_argument("--real", type=Path, default=None, help="an MVSNet-layout scene without ground truth")
+    parser.add_argument("--real-max-size", default="480x640", help="HEIGHTxWIDTH limit for --real")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--device", default="cpu")
+    return parser.parse_args()
+
+
+ARGS = _parse() if __name__ == "__main__" else None
+if ARGS is not None:
+    os.environ["OMP_NUM_THREADS"] = str(ARGS.threads)
+
+import torch  # noqa: E402
+import torch.nn.functional as F  # noqa: E402
+
+from etmvs_cli.device import resolve_device  # noqa: E402
+from etmvs_cli.evaluation.depth_metrics import depth_error_metrics  # noqa: E402
+from etmvs_cli.geometry.reprojection import reproject_through_sources, reprojection_errors, round_trip_cameras  # noqa: E402
+from etmvs_cli.model import ETMVSNet, load_checkpoint  # noqa: E402
+from etmvs_cli.training.datasets import MVSNetLayout, MVSTrainingDataset, SampleOptions  # noqa: E402
+from etmvs_cli.training.synth import SynthOptions, generate  # noqa: E402
+from etmvs_cli.weights import default_weights  # noqa: E402
+
+PLANES, WINDOW = 192, 7
+
+
+def plane_sweep_zncc(images: torch.Tensor, proj: torch.Tensor, depth_min: float, depth_max: float,
+                     planes: int = PLANES, window: int = WINDOW) -> torch.Tensor:
+    """Winner-take-all plane-sweep depth (H, W) of view 0.
+
+    ``images`` (V, 3, H, W) in [0, 1]; ``proj`` (V, 2, 4, 4) full-resolution extrinsic /
+    intrinsic stacks. ZNCC of ``window``-sized grey patches between the reference and each
+    source warped at every plane, averaged over the sources that see the pixel.
+    """
+    grey = images.mean(dim=1, keepdim=True).double()  # (V, 1, H, W)
+    num_views, _, height, width = grey.shape
+    proj = proj.double()
+    full = torch.eye(4, dtype=torch.float64).repeat(num_views, 1, 1)  # (V, 4, 4) P = [[K E], [0 0 0 1]]
+    full[:, :3, :4] = proj[:, 1, :3, :3] @ proj[:, 0, :3, :4]
+    pool = lambda x: F.avg_pool2d(x, window, stride=1, padding=window // 2, count_include_pad=False)  # noqa: E731
+    ref = grey[:1]
+    mu_r = pool(ref)
+    var_r = (pool(ref * ref) - mu_r**2).clamp(min=0)
+    inverse = torch.linspace(1.0 / depth_max, 1.0 / depth_min, planes, dtype=torch.float64)
+    ys, xs = torch.meshgrid(torch.arange(height, dtype=torch.float64), torch.arange(width, dtype=torch.float64),
+                            indexing="ij")
+    pixels = torch.stack([xs.ravel(), ys.ravel(), torch.ones(height * width, dtype=torch.float64)])  # (3, HW)
+    best = torch.full((height, width), -2.0, dtype=torch.float64)
+    best_depth = torch.zeros(height, width, dtype=torch.float64)
+    for inv_d in inverse:
+        depth = 1.0 / inv_d
+        score = torch.zeros(height, width, dtype=torch.float64)
+        seen = torch.zeros(height, width, dtype=torch.float64)
+        for src in range(1, num_views):
+            m = full[src] @ torch.linalg.inv(full[0])
+            points = m[:3, :3] @ (pixels * depth) + m[:3, 3:]
+            z = points[2].clamp(min=1e-9)
+            grid = torch.stack([points[0] / z / (width - 1) * 2 - 1, points[1] / z / (height - 1) * 2 - 1], dim=-1)
+            grid = grid.view(1, height, width, 2)
+            warped = F.grid_sample(grey[src : src + 1], grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+            inside = ((grid.abs() <= 1).all(dim=-1) & (points[2] > 0).view(1, height, width)).double()
+            mu_w = pool(warped)
+            var_w = (pool(warped * warped) - mu_w**2).clamp(min=0)
+            zncc = (pool(ref * warped) - mu_r * mu_w) / torch.sqrt(var_r * var_w + 1e-8)
+            score += (zncc[0, 0] * inside[0])
+            seen += inside[0]
+        score = torch.where(seen > 0, score / seen.clamp(min=1), torch.full_like(score, -2.0))
+        better = score > best
+        best = torch.where(better, score, best)
+        best_depth = torch.where(better, torch.full_like(best_depth, float(depth)), best_depth)
+    return best_depth.float()
+
+
+def network_depth(model: torch.nn.Module, sample: dict, device: torch.device) -> torch.Tensor:
+    """Final-stage depth (H, W) of the network on one sample."""
+    with torch.inference_mode():
+        outputs = model(sample["images"][None].to(device), [p[None].to(device) for p in sample["proj_matrices"]],
+                        sample["depth_min"].reshape(1).to(device), sample["depth_max"].reshape(1).to(device),
+                        epipolar_labels=[[r[None], s[None]] for r, s in sample["epipolar_labels"]])
+    return outputs[-1].depth[0].float().cpu()
+
+
+def _accumulate(totals: dict, name: str, metrics: dict) -> None:
+    count = metrics["valid_pixels"]
+    if not count:
+        return
+    entry = totals.setdefault(name, {"pixels": 0, "within_1pct": 0.0, "within_2pct": 0.0, "rel_error": 0.0})
+    entry["pixels"] += count
+    for key in ("within_1pct", "within_2pct", "rel_error"):
+        entry[key] += metrics[key] * count
+
+
+def held_out(data: Path, methods: dict, device: torch.device) -> dict:
+    layout = MVSNetLayout(data)
+    dataset = MVSTrainingDataset(layout, SampleOptions(num_views=ARGS.views, robust=False, colour_jitter=0.0))
+    chosen = []
+    for scene in sorted({s.scene for s in dataset.specs}):
+        specs = [i for i, s in enumerate(dataset.specs) if s.scene == scene]
+        step = max(1, len(specs) // ARGS.refs_per_scene)
+        chosen += specs[::step][: ARGS.refs_per_scene]
+    totals: dict = {}
+    timing: dict = {}
+    for index in chosen:
+        sample = dataset[index]
+        gt, mask = sample["depth"][3], sample["mask"][3] > 0.5
+        for name, method in methods.items():
+            started = time.perf_counter()
+            depth = method(sample)
+            timing[name] = timing.get(name, 0.0) + time.perf_counter() - started
+            _accumulate(totals, name, depth_error_metrics(depth, gt, mask))
+    for name, entry in totals.items():
+        for key in ("within_1pct", "within_2pct", "rel_error"):
+            entry[key] /= entry["pixels"]
+        entry["seconds_per_view"] = timing[name] / len(chosen)
+    return {"views": len(chosen), "methods": totals}
+
+
+def agreement(scene_dir: Path, depth_fn, max_h: int, max_w: int, views: int) -> float:
+    """Share of pixels (over all views) consistent with >= 2 of their first 4 sources."""
+    from etmvs_cli.scene import Scene
+    from etmvs_cli.training.datasets.core import epipolar_labels
+
+    scene = Scene(scene_dir)
+    maps, cams = {}, {}
+    for ref in scene.view_ids:
+        view_set = scene.load_views(ref, views, max_width=max_w, max_height=max_h)
+        height, width = view_set.images.shape[-2:]
+        sample = {"images": torch.from_numpy(view_set.images),
+                  "proj_matrices": [torch.from_numpy(p) for p in view_set.proj_matrices],
+                  "depth_min": torch.tensor(view_set.depth_min), "depth_max": torch.tensor(view_set.depth_max),
+                  "epipolar_labels": epipolar_labels(view_set.proj_matrices[0], height // 8, width // 8)}
+        maps[ref] = depth_fn(sample)
+        cams[ref] = (torch.from_numpy(view_set.intrinsic).double(), torch.from_numpy(view_set.extrinsic).double())
+    agreeing, total = 0, 0
+    for ref, depth in maps.items():
+        sources = scene.pairs[ref].sources[:4]
+        height, width = depth.shape
+        ys, xs = torch.meshgrid(torch.arange(height), torch.arange(width), indexing="ij")
+        pixels = torch.stack([xs.ravel(), ys.ravel()]).double()
+        cameras = round_trip_cameras(cams[ref][0], cams[ref][1], torch.stack([cams[s][0] for s in sources]),
+                                     torch.stack([cams[s][1] for s in sources]), [maps[s].shape for s in sources],
+                                     dtype=torch.float64)
+        d = depth.ravel().double()
+        trip = reproject_through_sources(pixels, d, cameras, torch.stack([maps[s].double() for s in sources]))
+        dist, rel = reprojection_errors(trip, pixels, d)
+        good = ((dist < 1.0) & (rel < 0.01)).sum(dim=0) >= 2
+        agreeing += int(good.sum())
+        total += good.numel()
+    return agreeing / max(total, 1)
+
+
+def main() -> int:
+    torch.set_num_threads(ARGS.threads)
+    device = resolve_device(ARGS.device)
+    weights = ARGS.weights or default_weights()
+    if weights is None:
+        print("no --weights given and no bundled checkpoint", file=sys.stderr)
+        return 2
+    trained = load_checkpoint(weights).to(device).eval()
+    torch.manual_seed(0)
+    untrained = ETMVSNet().to(device).eval()
+    methods = {
+        "trained": lambda s: network_depth(trained, s, device),
+        "untrained": lambda s: network_depth(untrained, s, device),
+        "plane sweep": lambda s: plane_sweep_zncc(s["images"], s["proj_matrices"][3], float(s["depth_min"]),
+                                                  float(s["depth_max"])),
+    }
+    height, width = (int(v) for v in ARGS.size.lower().split("x"))
+    print(f"weights: {weights}")
+    with tempfile.TemporaryDirectory() as tmp:
+        data = ARGS.data
+        if data is None:
+            data = Path(tmp) / "held_out"
+            started = time.perf_counter()
+            generate(data, SynthOptions(scenes=ARGS.scenes, views=ARGS.views_per_scene, height=height, width=width,
+                                        seed=ARGS.seed))
+            print(f"rendered {ARGS.scenes} held-out scenes (seed {ARGS.seed}, {height} x {width}) in "
+                  f"{time.perf_counter() - started:.1f} s")
+        result = held_out(data, methods, device)
+    base = result["methods"]["plane sweep"]
+    print(f"\nheld-out synthetic views: {result['views']} ({ARGS.views} views each)")
+    print(f"{'method':<12} {'within 1%':>10} {'within 2%':>10} {'mean rel err':>13} {'s/view':>8}   "
+          f"{'x sweep (1%)':>12} {'x sweep (rel err)':>17}")
+    for name, m in result["methods"].items():
+        print(f"{name:<12} {m['within_1pct']:>10.4f} {m['within_2pct']:>10.4f} {m['rel_error']:>13.4f} "
+              f"{m['seconds_per_view']:>8.2f}   {m['within_1pct'] / base['within_1pct']:>12.2f} "
+              f"{m['rel_error'] / base['rel_error']:>17.2f}")
+    if ARGS.real is not None:
+        max_h, max_w = (int(v) for v in ARGS.real_max_size.lower().split("x"))
+        print(f"\nreal scene {ARGS.real} (no ground truth): share of pixels agreeing with >= 2 of 4 sources "
+              f"(< 1 px, < 1% depth)")
+        for name, method in methods.items():
+            started = time.perf_counter()
+            share = agreement(ARGS.real, method, max_h, max_w, ARGS.views)
+            print(f"{name:<12} {share:>8.4f}   ({time.perf_counter() - started:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
