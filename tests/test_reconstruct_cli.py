@@ -215,6 +215,8 @@ def test_reconstruct_the_example_end_to_end(sfm_workspace, weights, tmp_path):
     assert summary["points"] == len(cloud["points"]) > 100
     assert (workspace / summary["outputs"]["mesh"]).is_file() and summary["mesh"]["faces"] > 0
     assert (workspace / "contact_sheet.png").is_file()
+    preview = cv2.imread(str(workspace / summary["outputs"]["cloud_preview"]))
+    assert preview.shape[:2] == (128, 192) and preview.any()
     assert len(list((workspace / "depth" / "depth_est").glob("*.pfm"))) == 8
     cloud_time = (workspace / "fused.ply").stat().st_mtime_ns
 

@@ -72,3 +72,39 @@ def write_image(path: str | Path, image_bgr: np.ndarray) -> None:
     with atomic_path(path) as tmp:
         if not cv2.imwrite(str(tmp), image_bgr):
             raise OSError(f"cannot write image {path}")
+
+
+def render_points(
+    points: np.ndarray,
+    colors: np.ndarray,
+    intrinsic: np.ndarray,
+    extrinsic: np.ndarray,
+    height: int,
+    width: int,
+    radius: int = 1,
+) -> np.ndarray:
+    """Splat a coloured cloud into a camera, nearest point wins: (H, W, 3) uint8 BGR.
+
+    Args:
+        points: (N, 3) world coordinates. colors: (N, 3) uint8 RGB.
+        intrinsic: (3, 3) for an image of ``height x width``. extrinsic: (4, 4) world-to-camera.
+        radius: half size in pixels of the square each point covers.
+    """
+    cam = np.asarray(points, np.float64) @ extrinsic[:3, :3].T + extrinsic[:3, 3]
+    front = cam[:, 2] > 1e-9
+    cam, rgb = cam[front], np.asarray(colors, np.uint8)[front]
+    pix = cam @ np.asarray(intrinsic, np.float64).T
+    x = np.round(pix[:, 0] / pix[:, 2]).astype(np.int64)
+    y = np.round(pix[:, 1] / pix[:, 2]).astype(np.int64)
+    image = np.zeros((height, width, 3), np.uint8)
+    zbuffer = np.full((height, width), np.inf)
+    order = np.argsort(-cam[:, 2])  # far first, so nearer points overwrite them
+    for dy in range(-radius, radius + 1):
+        for dx in range(-radius, radius + 1):
+            px, py = x[order] + dx, y[order] + dy
+            inside = (px >= 0) & (px < width) & (py >= 0) & (py < height)
+            px, py, depth, color = px[inside], py[inside], cam[order, 2][inside], rgb[order][inside]
+            nearer = depth < zbuffer[py, px]
+            zbuffer[py[nearer], px[nearer]] = depth[nearer]
+            image[py[nearer], px[nearer]] = color[nearer][:, ::-1]
+    return image

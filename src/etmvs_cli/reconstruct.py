@@ -119,6 +119,7 @@ class Workspace:
     cloud_path = property(lambda self: self.root / "fused.ply")
     mesh_path = property(lambda self: self.root / "mesh.ply")
     contact_sheet_path = property(lambda self: self.root / "contact_sheet.png")
+    cloud_preview_path = property(lambda self: self.root / "cloud_preview.png")
     summary_path = property(lambda self: self.root / "summary.json")
 
     def relative(self, path: Path) -> str:
@@ -141,7 +142,7 @@ class Workspace:
             "poses": [self.sfm_dir, self.poses_path, self.root / "import"],
             "views": [self.scene_dir],
             "depth": [self.depth_dir, self.contact_sheet_path],
-            "fusion": [self.cloud_path, self.cloud_path.with_suffix(".stats.json")],
+            "fusion": [self.cloud_path, self.cloud_path.with_suffix(".stats.json"), self.cloud_preview_path],
             "mesh": [self.mesh_path],
         }[stage]
 
@@ -298,6 +299,8 @@ def _run_fusion(run: _Run) -> dict:
     points = int(len(result.points))
     run.summary.update(points=points)
     run.summary.setdefault("outputs", {})["cloud"] = run.ws.relative(run.ws.cloud_path)
+    if write_cloud_preview(run.ws.depth_dir, result.points, result.colors, run.ws.cloud_preview_path):
+        run.summary["outputs"]["cloud_preview"] = run.ws.relative(run.ws.cloud_preview_path)
     return {"points": points}
 
 
@@ -317,7 +320,8 @@ def _run_mesh(run: _Run) -> dict:
 #: Top-level summary entries and ``outputs`` entries each stage writes (dropped when it is redone).
 _SUMMARY_KEYS = {"poses": ["images", "registered", "left_out", "sparse_points"], "views": ["views"],
                  "depth": [], "fusion": ["points"], "mesh": ["mesh"]}
-_OUTPUT_KEYS = {"poses": [], "views": ["scene"], "depth": ["depth", "contact_sheet"], "fusion": ["cloud"],
+_OUTPUT_KEYS = {"poses": [], "views": ["scene"], "depth": ["depth", "contact_sheet"],
+                "fusion": ["cloud", "cloud_preview"],
                 "mesh": ["mesh"]}
 
 _STAGE_FUNCTIONS: dict[str, Callable[[_Run], dict]] = {
@@ -336,6 +340,24 @@ def write_contact_sheet(preview_dir: Path, out_path: Path, limit: int = CONTACT_
         step = len(previews) / limit
         previews = [previews[int(i * step)] for i in range(limit)]
     write_image(out_path, contact_sheet(previews, columns=2, tile_width=720))
+    return out_path
+
+
+def write_cloud_preview(depth_dir: Path, points, colors, out_path: Path) -> Path | None:
+    """The fused cloud seen from the first view's camera, as a PNG (``None`` if nothing to show)."""
+    import numpy as np
+
+    from etmvs_cli.io.mvsnet import read_cam, read_pfm
+    from etmvs_cli.preview import render_points, write_image
+
+    cams = sorted((depth_dir / "cams").glob("*_cam.txt"))
+    depths = sorted((depth_dir / "depth_est").glob("*.pfm"))
+    if not cams or not depths or len(points) == 0:
+        return None
+    height, width = read_pfm(depths[0]).shape
+    cam = read_cam(cams[0], dtype=np.float64)
+    write_image(out_path, render_points(np.asarray(points), np.asarray(colors), cam.intrinsic, cam.extrinsic,
+                                        height, width))
     return out_path
 
 

@@ -76,7 +76,7 @@ def print_summary(summary: dict, workspace: Path) -> None:
     if summary.get("mesh"):
         parts.append(f"mesh of {summary['mesh'].get('faces', 0):,} triangles")
     console.print(f"[green]done[/]: {', '.join(parts)}")
-    for key in ("cloud", "mesh", "contact_sheet", "scene"):
+    for key in ("cloud", "mesh", "contact_sheet", "cloud_preview", "scene"):
         path = summary.get("outputs", {}).get(key)
         if path:
             console.print(f"  {key:13s} {workspace / path}")
