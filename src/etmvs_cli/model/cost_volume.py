@@ -1,0 +1,165 @@
+"""Plane-sweep cost volume: warping, group-wise correlation, view aggregation (section 5).
+
+Every function keeps the reference's float32 operation order (the matrix products, the
+``z == 0`` guard, the normalisation of sample coordinates, the running sums over views), since
+the depth maps of published checkpoints depend on those bits.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+#: Temperature of the softmax over depth that weights each source view.
+VIEW_WEIGHT_TEMPERATURE = 2.0
+#: Added to the sum of view weights before dividing by it.
+VIEW_WEIGHT_EPS = 1e-8
+
+
+def combined_projection(proj: Tensor) -> Tensor:
+    """``[[K @ E[:3, :4]], [0 0 0 1]]`` from an (..., 2, 4, 4) extrinsic / intrinsic stack -> (..., 4, 4)."""
+    out = proj[..., 0, :, :].clone()
+    out[..., :3, :4] = torch.matmul(proj[..., 1, :3, :3], proj[..., 0, :3, :4])
+    return out
+
+
+def pixel_grid(height: int, width: int, device: torch.device) -> Tensor:
+    """Homogeneous integer pixel coordinates ``(x, y, 1)`` of a grid, row-major: (3, height * width) float32."""
+    y, x = torch.meshgrid(torch.arange(height, dtype=torch.float32, device=device),
+                          torch.arange(width, dtype=torch.float32, device=device), indexing="ij")
+    return torch.stack((x.reshape(-1), y.reshape(-1), torch.ones(height * width, device=device)))
+
+
+def sampling_grid(rot_pixels: Tensor, trans: Tensor, hypotheses: Tensor, src_height: int, src_width: int) -> Tensor:
+    """``grid_sample`` coordinates of reference pixels lifted to their hypotheses.
+
+    Args:
+        rot_pixels: (B, 3, H*W) ``R @ (x, y, 1)`` of the reference pixels.
+        trans: (B, 3, 1) ``t`` of ``M = P_src @ inv(P_ref)``.
+        hypotheses: (B, D, H, W).
+
+    Returns:
+        (B, D*H, W, 2), x then y, normalised by ``(W_src - 1) / 2`` and ``(H_src - 1) / 2``
+        (``z == 0`` replaced by 1e-9).
+    """
+    batch, num_depths, height, width = hypotheses.shape
+    points = rot_pixels.unsqueeze(2) * hypotheses.reshape(batch, 1, num_depths, -1)
+    points += trans.reshape(batch, 3, 1, 1)  # (B, 3, D, H*W)
+    z = points[:, 2:3]
+    z.masked_fill_(z == 0, 1e-9)
+    xy = points[:, :2] / z
+    grid = xy.new_empty((batch, num_depths, height * width, 2))
+    torch.div(xy[:, 0], (src_width - 1) / 2, out=grid[..., 0])
+    torch.div(xy[:, 1], (src_height - 1) / 2, out=grid[..., 1])
+    grid -= 1
+    return grid.reshape(batch, num_depths * height, width, 2)
+
+
+def _relative_motion(src_projection: Tensor, inverse_ref_projection: Tensor, pixels: Tensor) -> tuple[Tensor, Tensor]:
+    """``(R @ pixels, t)`` of ``M = P_src @ inv(P_ref)``: (B, 3, N) and (B, 3, 1)."""
+    relative = torch.matmul(src_projection, inverse_ref_projection)
+    rot_pixels = torch.matmul(relative[:, :3, :3], pixels.unsqueeze(0).repeat(relative.shape[0], 1, 1))
+    return rot_pixels, relative[:, :3, 3:4]
+
+
+def group_correlation(ref_features: Tensor, warped: Tensor, groups: int) -> Tensor:
+    """Mean over each group of ``C / groups`` consecutive channels of ``ref * warped``.
+
+    The reference volume is broadcast over the hypotheses, never repeated.
+
+    Args:
+        ref_features: (B, C, H, W).
+        warped: (B, C, D, H, W).
+
+    Returns:
+        (B, groups, D, H, W).
+    """
+    batch, channels, num_depths, height, width = warped.shape
+    per_group = channels // groups
+    ref = ref_features.reshape(batch, groups, per_group, 1, height, width)
+    return (warped.reshape(batch, groups, per_group, num_depths, height, width) * ref).mean(2)
+
+
+def view_weight(cost: Tensor, channels: int) -> Tensor:
+    """``softmax_D(sum_G(cost) / 2) / sqrt(C)``: (B, G, D, H, W) -> (B, D, H, W)."""
+    return torch.softmax(cost.sum(1) / VIEW_WEIGHT_TEMPERATURE, 1) / math.sqrt(channels)
+
+
+#: Bytes of warped source features per chunk of hypotheses at inference.
+WARP_BUDGET_BYTES = 32 << 20
+
+
+def _source_cost(ref_features: Tensor, src_features: Tensor, rot_pixels: Tensor, trans: Tensor,
+                 hypotheses: Tensor, groups: int) -> Tensor:
+    """Group correlation of one source view over all hypotheses: (B, G, D, H, W).
+
+    At inference the hypotheses are taken in chunks, so that the warped features of only a few
+    depth planes exist at once.
+    """
+    batch, channels, src_height, src_width = src_features.shape
+    _, num_depths, height, width = hypotheses.shape
+    plane_bytes = batch * channels * height * width * src_features.element_size()
+    step = num_depths if torch.is_grad_enabled() else max(1, min(num_depths, WARP_BUDGET_BYTES // plane_bytes))
+    cost = None
+    for first in range(0, num_depths, step):
+        chunk = hypotheses[:, first:first + step]
+        with torch.no_grad():
+            grid = sampling_grid(rot_pixels, trans, chunk, src_height, src_width)
+        warped = F.grid_sample(src_features, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+        del grid
+        part = group_correlation(ref_features, warped.reshape(batch, channels, chunk.shape[1], height, width), groups)
+        del warped
+        if step == num_depths:
+            return part
+        if cost is None:
+            cost = part.new_empty((batch, groups, num_depths, height, width))
+        cost[:, :, first:first + step] = part
+    assert cost is not None
+    return cost
+
+
+def build_cost_volume(ref_features: Tensor, src_features: Sequence[Tensor] | Tensor, ref_proj: Tensor,
+                      src_proj: Tensor, hypotheses: Tensor, groups: int) -> Tensor:
+    """Aggregated group-correlation cost of all source views.
+
+    Args:
+        ref_features: (B, C, H, W).
+        src_features: S source views' (B, C, H, W) features (a sequence, or a (B, S, C, H, W) tensor).
+        ref_proj: (B, 2, 4, 4) and src_proj: (B, S, 2, 4, 4) extrinsic / intrinsic stacks.
+        hypotheses: (B, D, H, W).
+        groups: G.
+
+    Returns:
+        (B, G, D, H, W): ``sum_v w_v cost_v / (1e-8 + sum_v w_v)``, summed in view order.
+    """
+    channels, height, width = ref_features.shape[1:]
+    with torch.no_grad():
+        inverse_ref = torch.inverse(combined_projection(ref_proj))
+        pixels = pixel_grid(height, width, ref_features.device)
+    weighted_sum: Tensor | None = None
+    weight_sum: Tensor | None = None
+    if isinstance(src_features, Tensor):
+        src_features = src_features.unbind(1)
+    for view, features in enumerate(src_features):
+        with torch.no_grad():
+            rot_pixels, trans = _relative_motion(combined_projection(src_proj[:, view]), inverse_ref, pixels)
+        cost = _source_cost(ref_features, features, rot_pixels, trans, hypotheses, groups)
+        weight = view_weight(cost, channels)
+        if weighted_sum is None:
+            weight_sum = VIEW_WEIGHT_EPS + weight
+            weighted_sum = weight.unsqueeze(1) * cost
+        elif torch.is_grad_enabled():
+            weight_sum = weight_sum + weight
+            weighted_sum = weighted_sum + weight.unsqueeze(1) * cost
+        else:
+            weight_sum += weight
+            weighted_sum += weight.unsqueeze(1) * cost
+        del cost, weight
+    assert weighted_sum is not None and weight_sum is not None
+    if torch.is_grad_enabled():
+        return weighted_sum / weight_sum.unsqueeze(1)
+    return weighted_sum.div_(weight_sum.unsqueeze(1))
