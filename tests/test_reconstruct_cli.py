@@ -12,7 +12,7 @@ import pytest
 from typer.testing import CliRunner
 
 from etmvs_cli.cli import app
-from etmvs_cli.io.mvsnet import read_pair
+from etmvs_cli.io.mvsnet import read_pair, read_pfm
 from etmvs_cli.io.ply import read_ply
 from etmvs_cli.reconstruct import DepthStageOptions, PipelineOptions, Progress, run_pipeline
 
@@ -216,7 +216,8 @@ def test_reconstruct_the_example_end_to_end(sfm_workspace, weights, tmp_path):
     assert (workspace / summary["outputs"]["mesh"]).is_file() and summary["mesh"]["faces"] > 0
     assert (workspace / "contact_sheet.png").is_file()
     preview = cv2.imread(str(workspace / summary["outputs"]["cloud_preview"]))
-    assert preview.shape[:2] == (128, 192) and preview.any()
+    first_depth = read_pfm(sorted((workspace / "depth" / "depth_est").glob("*.pfm"))[0])
+    assert preview.shape[:2] == first_depth.shape and preview.any()
     assert len(list((workspace / "depth" / "depth_est").glob("*.pfm"))) == 8
     cloud_time = (workspace / "fused.ply").stat().st_mtime_ns
 
