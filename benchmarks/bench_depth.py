@@ -13,8 +13,9 @@ prints each against the baseline ``plain``:
 All configurations give the same depth maps (checked here as well). Memory is the peak
 resident-set growth during the call on CPU (sampled every 2 ms), ``torch.cuda.max_memory_allocated``
 on CUDA. Timings on a shared machine are noisy: each configuration is run ``--repeats`` times,
-interleaved, and the minimum is reported besides the first call. ``--reuse-heap`` applies
-:func:`etmvs_cli.model.heap.reuse_freed_memory` first (as the command-line tools do); ``--cold``
+interleaved, and the minimum is reported besides the first call; ``cpu s`` is the process CPU
+time of the call (all threads), which other users of the machine disturb less than wall time. ``--reuse-heap`` applies
+:func:`etmvs_cli.heap.reuse_freed_memory` first (as the command-line tools do); ``--cold``
 runs every configuration once in a fresh process instead, which is what one ``etmvs depth``
 view costs.
 
@@ -43,7 +44,7 @@ import torch
 from etmvs_cli.device import resolve_device
 from etmvs_cli.geometry.cameras import stage_projections
 from etmvs_cli.model import ETMVSNet, load_checkpoint
-from etmvs_cli.model.heap import reuse_freed_memory
+from etmvs_cli.heap import reuse_freed_memory
 
 #: The reference implementation's forward pass on the 2-core development machine (CPU,
 #: 1152 x 832, 5 views): seconds and peak memory in MB, as measured there.
@@ -121,17 +122,17 @@ class PeakMemory:
 
 
 def run_configuration(name: str, models: dict[str, ETMVSNet], inputs, device: torch.device, trim: bool = True):
-    """One forward pass: (seconds, peak MB, final depth on the CPU)."""
+    """One forward pass: (wall seconds, process CPU seconds, peak MB, final depth on the CPU)."""
     model = models["no-et" if name.endswith("no-et") else "et"]
     context = torch.enable_grad() if name == "plain" else torch.inference_mode()
     with PeakMemory(device, trim) as memory:
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         with context:
             depth = model(*inputs)[-1].depth
         if device.type == "cuda":
             torch.cuda.synchronize(device)
-        seconds = time.perf_counter() - start
-    return seconds, memory.peak_mb, depth.detach().cpu()
+        seconds, cpu_seconds = time.perf_counter() - start, time.process_time() - start_cpu
+    return seconds, cpu_seconds, memory.peak_mb, depth.detach().cpu()
 
 
 def _parse_args() -> argparse.Namespace:
@@ -183,15 +184,16 @@ def main() -> None:
     configs = [c.strip() for c in args.configs.split(",") if c.strip()]
     if args.child:
         device, models, inputs = _setup(args)
-        seconds, peak, depth = run_configuration(args.child, models, inputs, device)
-        print(json.dumps([seconds, peak, float(depth.double().sum())]))
+        seconds, cpu_seconds, peak, depth = run_configuration(args.child, models, inputs, device)
+        print(json.dumps([seconds, cpu_seconds, peak, float(depth.double().sum())]))
         return
 
     if args.cold:
         cold = _cold_runs(args, configs)
         times = {c: [cold[c][0]] for c in configs}
-        peaks = {c: [cold[c][1]] for c in configs}
-        sums = {c: cold[c][2] for c in configs}
+        cpu_times = {c: [cold[c][1]] for c in configs}
+        peaks = {c: [cold[c][2]] for c in configs}
+        sums = {c: cold[c][3] for c in configs}
         device = resolve_device(args.device)
         print(f"cold: one fresh process per configuration, device {device}, {args.views} views of "
               f"{args.width} x {args.height}, weights {args.weights or 'random'}, reuse heap {args.reuse_heap}")
@@ -200,23 +202,26 @@ def main() -> None:
         print(f"device {device} ({torch.get_num_threads()} CPU threads), {args.views} views of "
               f"{args.width} x {args.height}, weights {args.weights or 'random'}, reuse heap {args.reuse_heap}")
         times = {c: [] for c in configs}
+        cpu_times = {c: [] for c in configs}
         peaks = {c: [] for c in configs}
         sums = {}
         for _ in range(args.repeats):
             for config in configs:
-                seconds, peak, depth = run_configuration(config, models, inputs, device, not args.reuse_heap)
+                seconds, cpu_seconds, peak, depth = run_configuration(config, models, inputs, device,
+                                                                      not args.reuse_heap)
                 times[config].append(seconds)
+                cpu_times[config].append(cpu_seconds)
                 peaks[config].append(peak)
                 sums.setdefault(config, float(depth.double().sum()))
 
     baseline = "plain" if "plain" in configs else configs[0]
-    print(f"{'config':12s} {'first s':>8s} {'best s':>8s} {'peak MB':>8s} {'x ' + baseline:>10s} "
-          f"{'mem / ' + baseline:>12s}  depth checksum as {baseline}")
+    print(f"{'config':12s} {'first s':>8s} {'best s':>8s} {'cpu s':>7s} {'peak MB':>8s} {'x ' + baseline:>9s} "
+          f"{'cpu x':>6s} {'mem / ' + baseline:>11s}  depth checksum as {baseline}")
     for config in configs:
-        best, peak = min(times[config]), max(peaks[config])
-        print(f"{config:12s} {times[config][0]:8.2f} {best:8.2f} {peak:8.0f} "
-              f"{min(times[baseline]) / best:10.2f} {peak / max(max(peaks[baseline]), 1e-9):12.2f}  "
-              f"{sums[config] == sums[baseline]}")
+        best, cpu, peak = min(times[config]), min(cpu_times[config]), max(peaks[config])
+        print(f"{config:12s} {times[config][0]:8.2f} {best:8.2f} {cpu:7.2f} {peak:8.0f} "
+              f"{min(times[baseline]) / best:9.2f} {min(cpu_times[baseline]) / cpu:6.2f} "
+              f"{peak / max(max(peaks[baseline]), 1e-9):11.2f}  {sums[config] == sums[baseline]}")
     if device.type == "cpu" and "lean" in configs and (args.height, args.width, args.views) == (832, 1152, 5):
         print(f"reference implementation on the development machine: {REFERENCE_SECONDS} s, "
               f"{REFERENCE_PEAK_MB:.0f} MB -> lean is {REFERENCE_SECONDS / min(times['lean']):.2f}x faster, "

@@ -26,3 +26,8 @@ def root(
     ),
 ) -> None:
     """Photos to coloured point clouds and meshes, with ET-MVSNet depth estimation."""
+    from etmvs_cli.heap import reuse_freed_memory
+
+    # A process of ours is one long job: reusing freed heap blocks instead of unmapping them
+    # saves millions of page faults in the CPU forward pass (see heap.py).
+    reuse_freed_memory()

@@ -23,7 +23,7 @@ def depth(
     device: str = typer.Option("auto", "--device", help="auto (CUDA when available), cpu or cuda."),
     interval_scale: float = typer.Option(1.06, "--interval-scale", help="Factor on the cam file's depth interval (the DTU preset uses 1.06)."),
     ndepths: str = typer.Option("8,8,4,4", "--ndepths", help="Depth hypotheses per cascade stage, coarsest first."),
-    depth_ratios: str = typer.Option("0.5,0.5,0.5,0.5", "--depth-ratios", help="Per-stage factor on the previous stage's hypothesis spacing that sets the next search range."),
+    depth_ratios: str = typer.Option("0.5,0.5,0.5,0.5", "--depth-ratios", help="Half-width of each refined search range in hypothesis intervals of the stage before it; value i sets stage i+2's range (the authors' indexing, so the last value is unused)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Recompute views whose outputs already exist (default: skip them, so an interrupted run resumes)."),
 ) -> None:
     """Estimate a depth and a confidence map for every view of an MVSNet-layout scene."""

@@ -3,15 +3,16 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import TYPE_CHECKING, Annotated, Optional
 
 import typer
 
 from etmvs_cli.cli.app import app
 from etmvs_cli.cli.common import console, parse_int_list, progress_bar, reports_errors
 from etmvs_cli.errors import InputError
-from etmvs_cli.fusion import FusionOptions, FusionResult, ViewStats, fuse_workspace
-from etmvs_cli.fusion.mesh import MESH_SUFFIXES, MeshOptions, mesh_point_cloud
+
+if TYPE_CHECKING:  # the fusion stack (torch, open3d) is imported when the command runs
+    from etmvs_cli.fusion import FusionOptions, FusionResult
 
 
 @app.command("fuse")
@@ -39,7 +40,7 @@ def fuse(
         "--normals", help="open3d: plane fit to nearest points; depth: from the depth maps (faster on "
                           "large scenes); none.")] = "open3d",
     mesh: Annotated[Optional[Path], typer.Option(
-        "--mesh", help=f"Also write a Poisson mesh here ({', '.join(MESH_SUFFIXES)}).")] = None,
+        "--mesh", help="Also write a Poisson mesh here (.ply, .obj, .off, .stl, .gltf or .glb).")] = None,
     mesh_depth: Annotated[int, typer.Option("--mesh-depth", help="Octree depth of the Poisson solve.")] = 9,
     mesh_trim: Annotated[float, typer.Option(
         "--mesh-trim", help="Drop mesh vertices whose Poisson density is below this quantile.")] = 0.02,
@@ -47,6 +48,9 @@ def fuse(
         "--save-masks", help="Write photometric / geometric / final mask PNGs per view to <out stem>_masks/.")] = False,
 ) -> None:
     """Fuse depth maps into a coloured point cloud with normals; statistics go to <out stem>.stats.json."""
+    from etmvs_cli.fusion import FusionOptions
+    from etmvs_cli.fusion.mesh import MESH_SUFFIXES, MeshOptions, mesh_point_cloud
+
     if out.suffix.lower() != ".ply":
         raise InputError("the point cloud is written as PLY; give --out a .ply name", out)
     if mesh is not None and mesh.suffix.lower() not in MESH_SUFFIXES:
@@ -74,12 +78,14 @@ def fuse(
 
 def _fuse_with_progress(workspace: Path, out: Path, options: FusionOptions) -> FusionResult:
     """Run the fusion with a per-view progress bar on a terminal (none when output is redirected)."""
+    from etmvs_cli.fusion import ViewStats, fuse_workspace
+
     if not console.is_terminal:
         return fuse_workspace(workspace, out, options)
     with progress_bar() as bar:
         task = bar.add_task("fusing views", total=None)
 
-        def on_view(done: int, total: int, stats: ViewStats) -> None:
+        def on_view(done: int, total: int, stats: "ViewStats") -> None:
             bar.update(task, completed=done, total=total,
                        description=f"fusing views (view {stats.view}: {stats.points:,} points)")
 

@@ -9,7 +9,6 @@ import typer
 
 from etmvs_cli.cli.app import app
 from etmvs_cli.cli.common import console, parse_size, progress_bar, reports_errors
-from etmvs_cli.training.synth import SynthOptions, generate
 
 
 @app.command()
@@ -34,6 +33,8 @@ def synth(
     overwrite: bool = typer.Option(False, "--overwrite", help="Render scenes again even if finished."),
 ) -> None:
     """Render procedural scenes (open3d ray casting) into a training data set with exact depth."""
+    from etmvs_cli.training.synth import SynthOptions, generate
+
     height, width = parse_size(image_size, "--image-size")
     options = SynthOptions(scenes=scenes, views=views, height=height, width=width, seed=seed, rig=rig,
                            layout=layout, supersample=supersample, lighting_jitter=lighting_jitter,

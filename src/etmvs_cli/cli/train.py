@@ -8,7 +8,6 @@ import typer
 
 from etmvs_cli.cli.app import app
 from etmvs_cli.cli.common import console, fail, parse_float_list, parse_size, progress_bar, reports_errors
-from etmvs_cli.training.trainer import TrainConfig, TrainProgress, resume, train
 
 
 @app.command("train")
@@ -48,6 +47,8 @@ def train_command(
     val_batches: int = typer.Option(25, "--val-batches", help="Batches per validation."),
 ) -> None:
     """Train ET-MVSNet on depth ground truth: cross entropy on every stage, Adam with warm-up and step decay."""
+    from etmvs_cli.training.trainer import TrainConfig, TrainProgress, resume, train
+
     size = parse_size(image_size, "--image-size")
     height, width = size if size else (None, None)
     bar = progress_bar()

@@ -80,8 +80,10 @@ class ETMVSNet(nn.Module):
 
     Args:
         ndepths: hypotheses per stage.
-        depth_ratios: ``depth_ratios[s]`` (s >= 1) scales the half-width of stage s's inverse-depth
-            range in units of stage s-1's hypothesis interval; ``depth_ratios[0]`` is not used.
+        depth_ratios: ``depth_ratios[s - 1]`` (s >= 1, 0-based stages) scales the half-width of
+            stage s's inverse-depth range in units of stage s-1's hypothesis interval, indexed as
+            the authors' code does (so their test setting ``0.5,0.5,0.5,1`` means the same here);
+            the last value is not used.
         use_epipolar_transformer: run the epipolar transformer on source views (its weights are
             part of the model either way, so checkpoints are the same).
         groups: correlation groups per stage (the regularisers' input channels).
@@ -145,7 +147,7 @@ class ETMVSNet(nn.Module):
             else:
                 previous = outputs[-1]
                 near, far = inverse_depth_bounds(previous.depth.detach(), previous.hypotheses.detach(),
-                                                 self.depth_ratios[stage])
+                                                 self.depth_ratios[stage - 1])
                 hypotheses = refined_hypotheses(near, far, self.ndepths[stage], h, w)
             cost = build_cost_volume(features[0], features[1:], proj[:, 0], proj[:, 1:], hypotheses,
                                      self.groups[stage])
