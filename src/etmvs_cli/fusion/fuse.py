@@ -57,8 +57,9 @@ class FusionOptions:
       ``"depth"`` (from each view's depth map, much faster on large scenes) or ``"none"``;
       meshing needs normals.
     - ``save_masks``: write per-view mask PNGs (the geometric test then runs on every pixel).
-    - ``chunk_pairs``: pixel-source pairs per tensor batch (a few MB of float32, so that the
-      intermediates stay in cache); ``cache_views``: depth maps kept on the device.
+    - ``chunk_pairs``: pixel-source pairs per tensor batch (about 1 MB per float32
+      intermediate: large enough that per-batch overhead is small, small enough to bound
+      memory); ``cache_views``: depth maps kept on the device.
     """
 
     method: str = "dynamic"
@@ -73,7 +74,7 @@ class FusionOptions:
     normal_neighbours: int = 20
     save_masks: bool = False
     write_stats: bool = True
-    chunk_pairs: int = 1 << 17
+    chunk_pairs: int = 1 << 18
     cache_views: int = 24
 
     def confidence_threshold(self) -> float:
@@ -248,9 +249,21 @@ def fuse_cloud(
         stats.append(view_stats)
         if progress is not None:
             progress(done, len(views), view_stats)
-    return FusedCloud(points=np.concatenate(points), colors=np.concatenate(colors),
-                      normals=np.concatenate(normals) if options.normals == "depth" else None, views=stats,
+    return FusedCloud(points=_concatenate(points), colors=_concatenate(colors),
+                      normals=_concatenate(normals) if options.normals == "depth" else None, views=stats,
                       centres=np.stack(centres))
+
+
+def _concatenate(arrays: list[np.ndarray]) -> np.ndarray:
+    """``np.concatenate(arrays)`` (along the first axis) into memory from PyTorch's allocator.
+
+    NumPy asks the kernel for transparent huge pages for large arrays; on a busy machine the page
+    compaction this can trigger costs several times the copy itself (a DTU-sized cloud, 26 M
+    points: about 0.25 s instead of 0.6-1.1 s).
+    """
+    shape = (sum(len(a) for a in arrays), *arrays[0].shape[1:])
+    out = torch.empty(shape, dtype=torch.from_numpy(arrays[0][:0]).dtype).numpy()
+    return np.concatenate(arrays, out=out)
 
 
 @dataclass
@@ -274,48 +287,67 @@ def _fuse_view(ws: FusionWorkspace, view: int, rule: ConsistencyRule, conf_thres
     valid = depth > 0
     photometric = valid & (confidence > conf_threshold)
     candidates = valid if mask_dir is not None else photometric
-    geometric, fused_depth = _check_geometry(ws, view, sources, depth.flatten(), confidence.flatten(),
-                                             candidates.flatten(), rule, options.chunk_pairs)
-    geometric = geometric.view(height, width)
-    final = photometric & geometric
-
-    final_flat = final.flatten().nonzero().squeeze(1)
-    row = torch.div(final_flat, width, rounding_mode="floor")
-    pixels = torch.stack((final_flat - row * width, row)).to(torch.float32)
+    checked = _check_geometry(ws, view, sources, depth.flatten(), confidence.flatten(),
+                              candidates.flatten(), rule, options.chunk_pairs)
+    if mask_dir is None:  # every candidate passed the photometric test
+        keep, num_photometric = checked.passed, len(checked.index)
+    else:
+        keep, num_photometric = checked.passed & photometric.flatten()[checked.index], int(photometric.sum())
+    kept = keep.nonzero().squeeze(1)
+    final_flat = checked.index[kept]  # (P,) row-major, like a boolean mask of the map
     intrinsic = torch.from_numpy(cam.intrinsic).to(device, torch.float64)
     extrinsic = torch.from_numpy(cam.extrinsic).to(device, torch.float64)
-    world = pixels_to_world(pixels, fused_depth[final_flat], intrinsic, extrinsic).T.cpu().numpy()
+    world = pixels_to_world(checked.pixels[:, kept], checked.depth[kept], intrinsic, extrinsic).T.cpu().numpy()
     normals = None
     if options.normals == "depth":
+        fused_depth = depth.flatten().index_put((checked.index,), checked.depth)
         normals = depth_map_normals(fused_depth.view(height, width), intrinsic, extrinsic, final_flat).cpu().numpy()
-    final_np = final.cpu().numpy()
     image = ws.image(view, height, width)
+    colors = image.reshape(-1, 3)[final_flat.cpu().numpy()]
     centre = np.linalg.inv(cam.extrinsic.astype(np.float64))[:3, 3].astype(np.float32)
 
     if mask_dir is not None:
-        _write_masks(mask_dir, view, {"photo": photometric, "geo": geometric & valid, "final": final})
+        geometric = torch.zeros(height * width, dtype=torch.bool, device=device)
+        geometric[checked.index] = checked.passed
+        final = torch.zeros_like(geometric)
+        final[final_flat] = True
+        _write_masks(mask_dir, view, {"photo": photometric, "geo": geometric.view(height, width) & valid,
+                                      "final": final.view(height, width)})
 
-    num_photometric = int(photometric.sum())
     num_final = len(world)
     stats = {"view": view, "sources": len(sources), "width": width, "height": height,
              "photometric": num_photometric / (width * height),
              "geometric": num_final / num_photometric if num_photometric else 0.0,
              "final": num_final / (width * height), "points": num_final}
-    return _ViewPoints(points=world, colors=image[final_np], normals=normals, centre=centre, stats=stats)
+    return _ViewPoints(points=world, colors=colors, normals=normals, centre=centre, stats=stats)
+
+
+@dataclass
+class _CheckedPixels:
+    """The geometric test of the M candidate pixels of a view: ``index`` (M,) their row-major
+    flat indices (ascending), ``pixels`` (2, M) their x, y, ``passed`` (M,) bool, ``depth`` (M,)
+    their fused depth (their own depth where not averaged)."""
+
+    index: Tensor
+    pixels: Tensor
+    passed: Tensor
+    depth: Tensor
 
 
 def _check_geometry(ws: FusionWorkspace, view: int, sources: list[int], depth: Tensor, confidence: Tensor,
-                    candidates: Tensor, rule: ConsistencyRule, chunk_pairs: int) -> tuple[Tensor, Tensor]:
+                    candidates: Tensor, rule: ConsistencyRule, chunk_pairs: int) -> _CheckedPixels:
     """Geometric test of the ``candidates`` pixels of one view against all its sources.
 
-    ``depth``, ``confidence``, ``candidates`` flattened (H W,) -> ``geometric`` (H W,) bool and
-    the fused depth (H W,) (the view's own depth where not averaged).
+    ``depth``, ``confidence``, ``candidates`` flattened (H W,) -> the candidates' outcome.
     """
-    geometric = torch.zeros_like(candidates)
-    fused_depth = depth.clone()
-    if not sources:
-        return geometric, fused_depth
     width = ws.depth(view).shape[1]
+    index = candidates.nonzero().squeeze(1)
+    row = torch.div(index, width, rounding_mode="floor")
+    pixels = torch.stack((index - row * width, row)).to(depth.dtype)  # (2, M) candidate pixels
+    cand_depth = depth[index]
+    passed = torch.zeros_like(cand_depth, dtype=torch.bool)
+    if not sources:
+        return _CheckedPixels(index=index, pixels=pixels, passed=passed, depth=cand_depth)
     src_depths = [ws.depth(s) for s in sources]
     src_cams = [ws.camera(s) for s in sources]
     device = depth.device
@@ -330,11 +362,6 @@ def _check_geometry(ws: FusionWorkspace, view: int, sources: list[int], depth: T
     maps = torch.stack(src_depths) if same_size else src_depths
     chunk_pixels = max(chunk_pairs // len(sources), 256)
     keep_own = rule.keep_reference_above
-    index = candidates.nonzero().squeeze(1)
-    row = torch.div(index, width, rounding_mode="floor")
-    pixels = torch.stack((index - row * width, row)).to(depth.dtype)  # (2, M) candidate pixels
-    cand_depth = depth[index]
-    passed = torch.zeros_like(cand_depth, dtype=torch.bool)
     averaged = cand_depth.clone()
     for start in range(0, len(index), chunk_pixels):
         part = slice(start, start + chunk_pixels)
@@ -346,9 +373,7 @@ def _check_geometry(ws: FusionWorkspace, view: int, sources: list[int], depth: T
         averaged[part] = average_depth(ref_depth, trip.depth, consistency)
     if keep_own is not None:
         averaged = torch.where(confidence[index] > keep_own, cand_depth, averaged)
-    geometric[index] = passed
-    fused_depth[index] = averaged
-    return geometric, fused_depth
+    return _CheckedPixels(index=index, pixels=pixels, passed=passed, depth=averaged)
 
 
 def _write_masks(mask_dir: Path, view: int, masks: dict[str, Tensor]) -> None:
