@@ -88,14 +88,10 @@ def test_missing_folder_and_bad_options(tmp_path):
     assert not (tmp_path / "ws" / "summary.json").exists()
 
 
-def test_depth_stage_without_weights_fails_before_any_work(tmp_path):
-    from etmvs_cli.weights import default_weights
-
-    if default_weights() is not None:
-        pytest.skip("this installation bundles weights")
+def test_missing_weights_fail_before_any_work(tmp_path):
     photos = noise_photos(tmp_path / "photos", 3)
-    result = run_cli("reconstruct", photos, "--workspace", tmp_path / "ws")
-    assert_one_line_error(result, "--weights")
+    result = run_cli("reconstruct", photos, "--workspace", tmp_path / "ws", "--weights", tmp_path / "none.ckpt")
+    assert_one_line_error(result, "none.ckpt")
     assert not (tmp_path / "ws" / "sfm").exists()
 
 
