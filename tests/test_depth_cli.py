@@ -7,25 +7,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from typer.testing import CliRunner
 
-from etmvs_cli.cli import app
+from cli_helpers import assert_one_line_error, run_cli
 from etmvs_cli.io.mvsnet import read_cam, read_pfm
-
-runner = CliRunner()
-
-
-def run_cli(*args: str):
-    return runner.invoke(app, [str(a) for a in args], catch_exceptions=False)
-
-
-def assert_one_line_error(result, *fragments: str) -> None:
-    assert result.exit_code != 0
-    assert "Traceback" not in result.output
-    errors = [line for line in result.output.splitlines() if line.startswith("error:")]
-    assert len(errors) == 1, result.output
-    for fragment in fragments:
-        assert fragment in errors[0], (fragment, result.output)
 
 
 @pytest.fixture

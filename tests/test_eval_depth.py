@@ -9,13 +9,11 @@ import cv2
 import numpy as np
 import pytest
 import torch
-from typer.testing import CliRunner
 
-from etmvs_cli.cli import app
+from cli_helpers import run_cli
 from etmvs_cli.evaluation.depth_metrics import depth_error_metrics
 from etmvs_cli.io.mvsnet import write_pfm
 
-runner = CliRunner()
 
 # errors 0.5, 6 and 3.6 on depths 100, 200, 300 (relative 0.005, 0.03, 0.012); gt 0 is no depth,
 # the last pixel is masked out, the NaN prediction is left out
@@ -59,8 +57,6 @@ def test_shape_mismatch_is_refused():
 
 
 # --------------------------------------------------------------------------- command line
-def run_cli(*args):
-    return runner.invoke(app, [str(a) for a in args], catch_exceptions=False)
 
 
 @pytest.fixture

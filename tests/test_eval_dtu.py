@@ -9,16 +9,14 @@ import h5py
 import numpy as np
 import pytest
 import scipy.io
-from typer.testing import CliRunner
 
-from etmvs_cli.cli import app
+from cli_helpers import assert_one_line_error, run_cli
 from etmvs_cli.errors import InputError
 from etmvs_cli.evaluation.dtu import DTUEvalOptions, evaluate_dtu, in_cell_grid, matlab_round
 from etmvs_cli.evaluation.dtu_data import DTUScanFiles, load_ground_truth
 from etmvs_cli.evaluation.matfile import load_mat_variables
 from etmvs_cli.io.ply import read_ply, write_ply
 
-runner = CliRunner()
 
 BB = np.array([[0.0, 0.0, 0.0], [100.0, 100.0, 100.0]])  # 60 mm cells: 2 per axis, grid [0, 120)
 FULL_MASK = np.ones((101, 101, 101), dtype=bool)  # Res 1: voxels centred on 0 .. 100
@@ -226,17 +224,6 @@ def test_ground_truth_checks_shapes(tmp_path):
 
 
 # --------------------------------------------------------------------------- command line
-def run_cli(*args):
-    return runner.invoke(app, [str(a) for a in args], catch_exceptions=False)
-
-
-def assert_one_line_error(result, *fragments: str) -> None:
-    assert result.exit_code != 0
-    assert "Traceback" not in result.output
-    errors = [line for line in result.output.splitlines() if line.startswith("error:")]
-    assert len(errors) == 1, result.output
-    for fragment in fragments:
-        assert fragment in errors[0], (fragment, result.output)
 
 
 @pytest.fixture

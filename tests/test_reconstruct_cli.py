@@ -9,9 +9,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from typer.testing import CliRunner
 
-from etmvs_cli.cli import app
+from cli_helpers import assert_one_line_error, run_cli
 from etmvs_cli.io.mvsnet import read_pair, read_pfm
 from etmvs_cli.io.ply import read_ply
 from etmvs_cli.reconstruct import DepthStageOptions, PipelineOptions, Progress, run_pipeline
@@ -19,22 +18,6 @@ from etmvs_cli.reconstruct import DepthStageOptions, PipelineOptions, Progress, 
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLE = REPO / "examples" / "dino"
 DINO_BOX = "-0.061897,-0.018874,-0.057845,0.010897,0.068227,0.015495"
-
-runner = CliRunner()
-
-
-def run_cli(*args):
-    return runner.invoke(app, [str(a) for a in args], catch_exceptions=False)
-
-
-def assert_one_line_error(result, *fragments: str) -> str:
-    assert result.exit_code != 0, result.output
-    assert "Traceback" not in result.output
-    errors = [line for line in result.output.splitlines() if line.startswith("error:")]
-    assert len(errors) == 1, result.output
-    for fragment in fragments:
-        assert fragment in errors[0], (fragment, result.output)
-    return errors[0]
 
 
 def read_summary(workspace: Path) -> dict:
