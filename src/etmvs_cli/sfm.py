@@ -560,8 +560,6 @@ def run_sfm(
     ``merging``, ``undistortion``). Raises :class:`InputError` for unusable input and
     :class:`ReconstructionError` when fewer than 3 images register.
     """
-    import pycolmap
-
     options = options or SfmOptions()
     options.validate()
     folder = folder or scan_images(image_dir)

@@ -21,7 +21,7 @@ import numpy as np
 
 from etmvs_cli.errors import InputError
 from etmvs_cli.evaluation.depth_metrics import ABS_THRESHOLDS, REL_THRESHOLDS, depth_error_metrics
-from etmvs_cli.io.mvsnet import read_pfm
+from etmvs_cli.io.mvsnet import read_depth_file, read_npy
 
 DEPTH_SUFFIXES = (".pfm", ".npy")
 MASK_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".npy")
@@ -62,22 +62,17 @@ def view_files(folder: str | Path, suffixes: tuple[str, ...], what: str) -> dict
 
 def read_depth_map(path: str | Path) -> np.ndarray:
     """A depth map (H, W) float32 from a PFM or ``.npy`` file."""
-    path = Path(path)
-    if path.suffix.lower() == ".pfm":
-        depth = read_pfm(path)
-    else:
-        depth = _load_npy(path)
-    depth = np.squeeze(depth)
+    depth = np.squeeze(read_depth_file(path))
     if depth.ndim != 2:
         raise InputError(f"a depth map has 2 dimensions, this one has shape {depth.shape}", path)
-    return depth.astype(np.float32, copy=False)
+    return depth
 
 
 def read_mask(path: str | Path) -> np.ndarray:
     """A mask (H, W) bool from an image (value > 10) or a ``.npy`` array (non-zero)."""
     path = Path(path)
     if path.suffix.lower() == ".npy":
-        mask = np.squeeze(_load_npy(path)) != 0
+        mask = np.squeeze(read_npy(path)) != 0
     else:
         image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
         if image is None:
@@ -87,12 +82,6 @@ def read_mask(path: str | Path) -> np.ndarray:
         raise InputError(f"a mask has 2 dimensions, this one has shape {mask.shape}", path)
     return mask
 
-
-def _load_npy(path: Path) -> np.ndarray:
-    try:
-        return np.asarray(np.load(path, allow_pickle=False))
-    except (OSError, ValueError) as exc:
-        raise InputError(f"cannot read .npy file ({exc})", path) from None
 
 
 def resize_nearest(array: np.ndarray, height: int, width: int) -> np.ndarray:

@@ -186,6 +186,24 @@ def read_pfm(path: str | Path) -> np.ndarray:
     return np.ascontiguousarray(np.flipud(array.reshape(shape)))
 
 
+def read_npy(path: str | Path) -> np.ndarray:
+    """An array from a ``.npy`` file (pickles refused); :class:`InputError` naming the file."""
+    try:
+        return np.asarray(np.load(path, allow_pickle=False))
+    except (OSError, ValueError) as exc:
+        raise InputError(f"cannot read .npy file ({exc})", path) from None
+
+
+def read_depth_file(path: str | Path) -> np.ndarray:
+    """A depth map as float32 from a PFM file or, for any other suffix, a ``.npy`` file.
+
+    The array keeps the shape stored in the file; callers check it.
+    """
+    path = Path(path)
+    depth = read_pfm(path) if path.suffix.lower() == ".pfm" else read_npy(path)
+    return depth.astype(np.float32, copy=False)
+
+
 def write_pfm(path: str | Path, array: np.ndarray) -> None:
     """Write a float32 (H, W) or (H, W, 3) array as little-endian PFM, atomically."""
     array = np.asarray(array, dtype=np.float32)

@@ -16,7 +16,7 @@ import numpy as np
 
 from etmvs_cli.errors import InputError
 from etmvs_cli.geometry.cameras import depth_range
-from etmvs_cli.io.mvsnet import CamFile, read_pfm
+from etmvs_cli.io.mvsnet import CamFile, read_depth_file
 from etmvs_cli.scene import Scene, read_image_rgb
 from etmvs_cli.training.datasets.core import Layout, ReferenceDepth, SampleSpec, read_list_file, specs_from_pairs
 
@@ -80,13 +80,7 @@ class MVSNetLayout(Layout):
 
     def reference_depth(self, spec: SampleSpec, ref_cam: CamFile) -> ReferenceDepth:
         path = self.depth_path(spec.scene, spec.ref)
-        if path.suffix == ".npy":
-            try:
-                depth = np.load(path).astype(np.float32)
-            except (OSError, ValueError) as exc:
-                raise InputError(f"cannot read depth map ({exc})", path) from None
-        else:
-            depth = read_pfm(path)
+        depth = read_depth_file(path)
         if depth.ndim != 2:
             raise InputError(f"a depth map must be one channel, got shape {depth.shape}", path)
         mask = np.isfinite(depth) & (depth > 0)
