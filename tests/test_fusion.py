@@ -15,6 +15,7 @@ from typer.testing import CliRunner
 
 from etmvs_cli.cli import app
 from etmvs_cli.fusion import FusionOptions, fuse_cloud, fuse_workspace
+from etmvs_cli.fusion.consistency import average_depth
 from etmvs_cli.fusion.dynamic import DynamicCheck
 from etmvs_cli.fusion.mesh import MeshOptions, mesh_point_cloud
 from etmvs_cli.geometry.reprojection import (
@@ -116,11 +117,26 @@ def test_round_trip_of_a_plane():
 
 def test_dynamic_levels_follow_the_ten_thresholds():
     check = DynamicCheck()
-    dist = torch.tensor([0.1, 0.6, 4.9, 5.0, 0.1, 0.1, 0.1, float("nan")])
-    rel = torch.tensor([1e-5, 1e-5, 1e-5, 1e-5, 2.2e-5, 9.9e-4, 1.01e-3, 0.0])
+    nan, inf = float("nan"), float("inf")
+    dist = torch.tensor([0.1, 0.6, 4.9, 5.0, 0.1, 0.1, 0.1, nan, 0.1, inf, 0.1])
+    rel = torch.tensor([1e-5, 1e-5, 1e-5, 1e-5, 2.2e-5, 9.9e-4, 1.01e-3, 0.0, nan, 0.0, inf])
     # level (0-based) = smallest i - 1 with dist < i / 2 and rel < log10(max(i, 1.05)) / 1000
-    expected = [0, 1, 9, 10, 1, 9, 10, 10]
+    expected = [0, 1, 9, 10, 1, 9, 10, 10, 10, 10, 10]
     assert check.agreement_level(dist[None], rel[None])[0].tolist() == expected
+    weight = check.check(dist[None], rel[None]).weight[0]
+    assert weight.tolist() == [float(level < 10) for level in expected]
+
+
+def test_sources_that_disagree_do_not_enter_the_average():
+    # three sources: two agree at level 1 (depths 2.00002 and 1.99998), one is broken (NaN / inf)
+    ref_depth = torch.tensor([2.0, 2.0])
+    trip_depth = torch.tensor([[2.00002, 2.00002], [1.99998, 1.99998], [float("nan"), float("inf")]])
+    dist = torch.tensor([[0.1, 0.1], [0.1, 0.1], [float("nan"), 0.1]])
+    rel = (trip_depth - ref_depth).abs() / ref_depth
+    consistency = DynamicCheck().check(dist, rel)
+    assert consistency.geometric.tolist() == [True, True]
+    assert consistency.used_count.tolist() == [2, 2]
+    torch.testing.assert_close(average_depth(ref_depth, trip_depth, consistency), torch.full((2,), 2.0))
 
 
 def test_dynamic_witness_rule_counts_sources_per_level():
@@ -213,6 +229,19 @@ def test_matches_reference_fixture(fixtures_dir):
     near_reference = cKDTree(ours).query(reference, distance_upper_bound=1e-5)[0] < 1e-5
     assert near_ours.mean() >= 0.999
     assert near_reference.mean() >= 0.999
+
+
+def test_views_fused_in_parallel_give_the_same_cloud(fixtures_dir):
+    workspace = fixtures_dir / "fusion_dino"
+    threads = torch.get_num_threads()
+    one = fuse_cloud(workspace, FusionOptions(device="cpu", normals="depth", workers=1))
+    three = fuse_cloud(workspace, FusionOptions(device="cpu", normals="depth", workers=3))
+    assert [v.view for v in three.views] == [v.view for v in one.views]
+    assert [v.points for v in three.views] == [v.points for v in one.views]
+    np.testing.assert_array_equal(three.points, one.points)
+    np.testing.assert_array_equal(three.colors, one.colors)
+    np.testing.assert_array_equal(three.normals, one.normals)
+    assert torch.get_num_threads() == threads  # restored after the parallel run
 
 
 def test_mesh_from_fused_fixture_cloud(fixtures_dir, tmp_path):

@@ -30,6 +30,9 @@ def fuse(
     views: Annotated[Optional[str], typer.Option(
         "--views", help="Comma-separated reference views to fuse (default: all of pair.txt).")] = None,
     device: Annotated[str, typer.Option("--device", help="auto, cpu or cuda.")] = "auto",
+    workers: Annotated[int, typer.Option(
+        "--workers", "-j", help="Reference views fused at once, each in its own thread (0: one per CPU "
+                                "thread of PyTorch, at most 4, on the CPU; one on CUDA). The cloud is the same.")] = 0,
     min_views: Annotated[Optional[int], typer.Option(
         "--min-views", help="pcd: sources that must agree (default 5; the original MVSNet rule uses 3).")] = None,
     max_reproj_px: Annotated[Optional[float], typer.Option(
@@ -61,7 +64,7 @@ def fuse(
     mesh_options.validate()
     options = FusionOptions(method=method, conf=conf, views=parse_int_list(views, "--views"), device=device,
                             min_views=min_views, max_reproj_px=max_reproj_px, max_rel_depth=max_rel_depth,
-                            normals=normals, save_masks=save_masks)
+                            normals=normals, save_masks=save_masks, workers=workers)
     options.validate()
 
     result = _fuse_with_progress(workspace, out, options)

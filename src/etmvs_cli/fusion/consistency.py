@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Protocol
 
+import torch
 from torch import Tensor
 
 
@@ -18,12 +19,13 @@ from torch import Tensor
 class Consistency:
     """Outcome of a consistency rule for N reference pixels and S sources.
 
-    ``geometric`` (N,) bool: the pixel passes; ``used`` (S, N) bool: that source's reprojected
-    depth joins the average; ``used_count`` (N,) int: ``used.sum(0)``.
+    ``geometric`` (N,) bool: the pixel passes; ``weight`` (S, N) float, 1.0 where that source's
+    reprojected depth joins the average (it is then finite) and 0.0 elsewhere; ``used_count``
+    (N,) int: how many sources have weight 1.
     """
 
     geometric: Tensor
-    used: Tensor
+    weight: Tensor
     used_count: Tensor
 
 
@@ -48,5 +50,6 @@ def average_depth(ref_depth: Tensor, trip_depth: Tensor, consistency: Consistenc
 
     ``ref_depth`` (N,), ``trip_depth`` (S, N) -> (N,).
     """
-    total = (trip_depth * consistency.used).sum(0) + ref_depth  # a product: faster than torch.where
+    # a depth of a source with weight 0 may be NaN or infinite: its product is cleared to 0
+    total = torch.mul(trip_depth, consistency.weight).nan_to_num_(nan=0.0).sum(0).add_(ref_depth)
     return total / (consistency.used_count + 1).to(total.dtype)

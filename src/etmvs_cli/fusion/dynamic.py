@@ -16,7 +16,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 from etmvs_cli.errors import InputError
@@ -39,30 +41,41 @@ class DynamicCheck:
         return [(i / 2, math.log10(max(i, 1.05)) / 1000) for i in range(1, self.levels + 1)]
 
     def agreement_level(self, dist: Tensor, rel: Tensor) -> Tensor:
-        """Smallest level, 0-based, at which each source agrees; ``levels`` where none; (S, N) int32.
+        """Smallest level, 0-based, at which each source agrees; ``levels`` where none; (S, N) int32."""
+        return self._level(dist, rel).to(torch.int32)
+
+    def _level(self, dist: Tensor, rel: Tensor) -> Tensor:
+        """:meth:`agreement_level` as a float tensor before the cast, which truncates (S, N).
 
         Distance: ``dist < i / 2`` holds from ``i - 1 = floor(2 dist)`` on. Depth: with
         ``g = 10 ** (1000 rel)``, ``rel < log10(max(i, 1.05)) / 1000`` holds from ``i - 1 = 0``
         when ``g < 1.05`` and from ``i - 1 = floor(g)`` otherwise. The level is the floor of the
         larger of ``2 dist`` and that ``g`` (floor is monotone, and the int32 cast of a
-        non-negative number is its floor). NaN counts as no agreement.
+        non-negative number is its floor), capped at ``levels``. NaN counts as no agreement.
         """
-        growth = (rel * (1000.0 * math.log2(10.0))).exp2_()
-        growth.masked_fill_(growth < 1.05, 0.0)
+        growth = torch.mul(rel, 1000.0 * math.log2(10.0)).exp2_().nan_to_num_(nan=math.inf)
+        growth = F.threshold(growth, _BELOW_1_05, 0.0, inplace=True)  # growth < 1.05 -> 0, in one pass
         level = torch.maximum(dist * 2.0, growth, out=growth)
-        return torch.fmin(level, torch.tensor(float(self.levels), device=dist.device), out=level).to(torch.int32)
+        cap = float(self.levels)
+        return level.nan_to_num_(nan=cap, posinf=cap).clamp_(max=cap)
 
     def check(self, dist: Tensor, rel: Tensor) -> Consistency:
         """``dist``, ``rel`` (S, N) -> pixels with, for some i, at least i sources agreeing at level i."""
-        level = self.agreement_level(dist, rel)
-        geometric, used_count = _witness_test(level, self.levels)
-        return Consistency(geometric=geometric, used=level < self.levels, used_count=used_count)
+        level = self._level(dist, rel)
+        # 1.0 where a source agrees at some level (level < levels), else 0.0: float arithmetic
+        # is much cheaper here than a boolean mask
+        weight = torch.sub(self.levels, level).sign_()
+        geometric, used_count = _witness_test(level.to(torch.int32), self.levels)
+        return Consistency(geometric=geometric, weight=weight, used_count=used_count)
 
     def describe(self) -> dict:
         return {"name": self.name, "levels": [{"max_reproj_px": px, "max_rel_depth": rel}
                                               for px, rel in self.thresholds()],
                 "keep_reference_above": self.keep_reference_above}
 
+
+#: the largest float32 below float32(1.05): ``x > _BELOW_1_05`` is ``not x < 1.05`` in float32
+_BELOW_1_05 = float(np.nextafter(np.float32(1.05), np.float32(0.0)))
 
 _FIELD_BITS = 5  # a count of at most 15 plus a carry bit
 

@@ -35,11 +35,13 @@ from etmvs_cli.geometry.reprojection import (
 )
 from etmvs_cli.io.atomic import atomic_path, write_text_atomic
 from etmvs_cli.io.ply import write_ply
+from etmvs_cli.threads import intra_op_threads, ordered_map
 
 METHODS = ("dynamic", "pcd")
 DEFAULT_CONF = {"dynamic": 0.55, "pcd": 0.9}
 NORMALS = ("open3d", "depth", "none")
 PCD_DEFAULTS = {"min_views": 5, "max_reproj_px": 0.25, "max_rel_depth": 0.001}
+MAX_AUTO_WORKERS = 4  # each view in flight holds its chunk intermediates (~50 MB) and source stack
 
 
 @dataclass
@@ -57,6 +59,9 @@ class FusionOptions:
       ``"depth"`` (from each view's depth map, much faster on large scenes) or ``"none"``;
       meshing needs normals.
     - ``save_masks``: write per-view mask PNGs (the geometric test then runs on every pixel).
+    - ``workers``: reference views fused at the same time, each in its own thread with
+      single-threaded tensor operations (0: one per PyTorch CPU thread, at most 4, on the CPU;
+      one on CUDA); the result does not depend on it.
     - ``chunk_pairs``: pixel-source pairs per tensor batch (about 1 MB per float32
       intermediate: large enough that per-batch overhead is small, small enough to bound
       memory); ``cache_views``: depth maps kept on the device.
@@ -74,6 +79,7 @@ class FusionOptions:
     normal_neighbours: int = 20
     save_masks: bool = False
     write_stats: bool = True
+    workers: int = 0
     chunk_pairs: int = 1 << 18
     cache_views: int = 24
 
@@ -103,6 +109,14 @@ class FusionOptions:
             raise InputError(f"--normals must be one of {', '.join(NORMALS)}, got {self.normals!r}")
         if self.chunk_pairs < 1 or self.cache_views < 1 or self.normal_neighbours < 3:
             raise InputError("chunk_pairs and cache_views must be positive, normal_neighbours at least 3")
+        if self.workers < 0:
+            raise InputError(f"--workers must be 0 (automatic) or more, got {self.workers}")
+
+    def view_workers(self, device: torch.device) -> int:
+        """How many reference views to fuse at once on ``device`` (see ``workers``)."""
+        if self.workers > 0:
+            return self.workers
+        return 1 if device.type != "cpu" else max(1, min(torch.get_num_threads(), MAX_AUTO_WORKERS))
 
 
 @dataclass
@@ -237,18 +251,23 @@ def fuse_cloud(
     if not views:
         raise InputError("no view to fuse (--views is empty)")
 
-    points, colors, centres, normals, stats = [], [], [], [], []
-    for done, view in enumerate(views, start=1):
+    def fuse_one(view: int) -> tuple[_ViewPoints, float]:
         started = time.perf_counter()
         fused = _fuse_view(ws, view, rule, conf, options, mask_dir)
-        points.append(fused.points)
-        colors.append(fused.colors)
-        normals.append(fused.normals)
-        centres.append(fused.centre)
-        view_stats = ViewStats(seconds=time.perf_counter() - started, **fused.stats)
-        stats.append(view_stats)
-        if progress is not None:
-            progress(done, len(views), view_stats)
+        return fused, time.perf_counter() - started
+
+    workers = options.view_workers(device)
+    points, colors, centres, normals, stats = [], [], [], [], []
+    with intra_op_threads(1 if workers > 1 and device.type == "cpu" else torch.get_num_threads()):
+        for done, (fused, seconds) in enumerate(ordered_map(fuse_one, views, workers), start=1):
+            points.append(fused.points)
+            colors.append(fused.colors)
+            normals.append(fused.normals)
+            centres.append(fused.centre)
+            view_stats = ViewStats(seconds=seconds, **fused.stats)
+            stats.append(view_stats)
+            if progress is not None:
+                progress(done, len(views), view_stats)
     return FusedCloud(points=_concatenate(points), colors=_concatenate(colors),
                       normals=_concatenate(normals) if options.normals == "depth" else None, views=stats,
                       centres=np.stack(centres))
@@ -293,17 +312,18 @@ def _fuse_view(ws: FusionWorkspace, view: int, rule: ConsistencyRule, conf_thres
         keep, num_photometric = checked.passed, len(checked.index)
     else:
         keep, num_photometric = checked.passed & photometric.flatten()[checked.index], int(photometric.sum())
-    kept = keep.nonzero().squeeze(1)
-    final_flat = checked.index[kept]  # (P,) row-major, like a boolean mask of the map
+    kept = _flat_nonzero(keep)
+    final_flat = checked.index.index_select(0, kept)  # (P,) row-major, like a boolean mask of the map
     intrinsic = torch.from_numpy(cam.intrinsic).to(device, torch.float64)
     extrinsic = torch.from_numpy(cam.extrinsic).to(device, torch.float64)
-    world = pixels_to_world(checked.pixels[:, kept], checked.depth[kept], intrinsic, extrinsic).T.cpu().numpy()
+    world = pixels_to_world(checked.pixels.index_select(1, kept), checked.depth.index_select(0, kept),
+                            intrinsic, extrinsic).T.cpu().numpy()
     normals = None
     if options.normals == "depth":
         fused_depth = depth.flatten().index_put((checked.index,), checked.depth)
         normals = depth_map_normals(fused_depth.view(height, width), intrinsic, extrinsic, final_flat).cpu().numpy()
     image = ws.image(view, height, width)
-    colors = image.reshape(-1, 3)[final_flat.cpu().numpy()]
+    colors = torch.from_numpy(image).view(-1, 3).index_select(0, final_flat.cpu()).numpy()
     centre = np.linalg.inv(cam.extrinsic.astype(np.float64))[:3, 3].astype(np.float32)
 
     if mask_dir is not None:
@@ -340,11 +360,10 @@ def _check_geometry(ws: FusionWorkspace, view: int, sources: list[int], depth: T
 
     ``depth``, ``confidence``, ``candidates`` flattened (H W,) -> the candidates' outcome.
     """
-    width = ws.depth(view).shape[1]
-    index = candidates.nonzero().squeeze(1)
-    row = torch.div(index, width, rounding_mode="floor")
-    pixels = torch.stack((index - row * width, row)).to(depth.dtype)  # (2, M) candidate pixels
-    cand_depth = depth[index]
+    height, width = ws.depth(view).shape
+    index = _flat_nonzero(candidates)
+    pixels = ws.pixel_coordinates(height, width).index_select(1, index).to(depth.dtype)  # (2, M)
+    cand_depth = depth.index_select(0, index)
     passed = torch.zeros_like(cand_depth, dtype=torch.bool)
     if not sources:
         return _CheckedPixels(index=index, pixels=pixels, passed=passed, depth=cand_depth)
@@ -362,7 +381,8 @@ def _check_geometry(ws: FusionWorkspace, view: int, sources: list[int], depth: T
     maps = torch.stack(src_depths) if same_size else src_depths
     chunk_pixels = max(chunk_pairs // len(sources), 256)
     keep_own = rule.keep_reference_above
-    averaged = cand_depth.clone()
+    cand_confidence = confidence.index_select(0, index) if keep_own is not None else None
+    averaged = torch.empty_like(cand_depth)
     for start in range(0, len(index), chunk_pixels):
         part = slice(start, start + chunk_pixels)
         ref_pixels, ref_depth = pixels[:, part], cand_depth[part]
@@ -370,10 +390,18 @@ def _check_geometry(ws: FusionWorkspace, view: int, sources: list[int], depth: T
         dist, rel = reprojection_errors(trip, ref_pixels, ref_depth)
         consistency = rule.check(dist, rel)
         passed[part] = consistency.geometric
-        averaged[part] = average_depth(ref_depth, trip.depth, consistency)
-    if keep_own is not None:
-        averaged = torch.where(confidence[index] > keep_own, cand_depth, averaged)
+        fused = average_depth(ref_depth, trip.depth, consistency)
+        if cand_confidence is not None:  # confident pixels keep their own depth
+            fused = torch.where(cand_confidence[part] > keep_own, ref_depth, fused)
+        averaged[part] = fused
     return _CheckedPixels(index=index, pixels=pixels, passed=passed, depth=averaged)
+
+
+def _flat_nonzero(mask: Tensor) -> Tensor:
+    """Indices of the True entries of a 1-D bool ``mask`` (M,) int64, ascending, on its device."""
+    if mask.device.type == "cpu":  # NumPy's is several times faster than torch's on the CPU
+        return torch.from_numpy(np.flatnonzero(mask.numpy()))
+    return mask.nonzero().squeeze(1)
 
 
 def _write_masks(mask_dir: Path, view: int, masks: dict[str, Tensor]) -> None:

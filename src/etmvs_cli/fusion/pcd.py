@@ -37,7 +37,7 @@ class FixedThresholdCheck:
         """``dist``, ``rel`` (S, N): a source agrees when ``dist < max_reproj_px`` and ``rel < max_rel_depth``."""
         used = (dist < self.max_reproj_px) & (rel < self.max_rel_depth)
         count = used.sum(0)
-        return Consistency(geometric=count >= self.min_views, used=used, used_count=count)
+        return Consistency(geometric=count >= self.min_views, weight=used.to(dist.dtype), used_count=count)
 
     def describe(self) -> dict:
         return {"name": self.name, "min_views": self.min_views, "max_reproj_px": self.max_reproj_px,

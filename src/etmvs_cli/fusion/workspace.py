@@ -10,11 +10,12 @@ Layout (as ``etmvs depth`` writes it)::
 
 Depth maps are kept on the compute device in a small least-recently-used cache, so a view read
 as a source for several neighbours is read once while memory stays bounded, whatever the number
-of views.
+of views. Reads are safe from several threads at once.
 """
 
 from __future__ import annotations
 
+import threading
 from collections import OrderedDict
 from pathlib import Path
 
@@ -47,6 +48,8 @@ class FusionWorkspace:
             raise InputError("pair file lists no views", pair_path)
         self._cameras: dict[int, CamFile] = {}
         self._depths: OrderedDict[int, Tensor] = OrderedDict()
+        self._pixel_grids: dict[tuple[int, int], Tensor] = {}
+        self._lock = threading.RLock()  # guards the caches
 
     # paths -------------------------------------------------------------------------------------
     def cam_path(self, view: int) -> Path:
@@ -76,25 +79,36 @@ class FusionWorkspace:
 
     def camera(self, view: int) -> CamFile:
         """The cam file of ``view``, parsed as float32 (as the reference implementation does)."""
-        if view not in self._cameras:
-            path = self.cam_path(view)
-            if not path.is_file():
-                raise InputError("missing cam file", path)
-            self._cameras[view] = read_cam(path, dtype=np.float32)
-        return self._cameras[view]
+        with self._lock:
+            if view not in self._cameras:
+                path = self.cam_path(view)
+                if not path.is_file():
+                    raise InputError("missing cam file", path)
+                self._cameras[view] = read_cam(path, dtype=np.float32)
+            return self._cameras[view]
 
     def depth(self, view: int) -> Tensor:
         """(H, W) float32 depth map of ``view`` on the device; non-finite values become 0."""
-        if view in self._depths:
-            self._depths.move_to_end(view)
-            return self._depths[view]
-        array = self._read_map(self.depth_path(view), "depth map")
-        self._check_camera(view, array.shape)
-        depth = torch.from_numpy(array).to(self.device).nan_to_num_(nan=0.0, posinf=0.0, neginf=0.0)
-        self._depths[view] = depth
-        while len(self._depths) > self.cache_size:
-            self._depths.popitem(last=False)
-        return depth
+        with self._lock:
+            if view in self._depths:
+                self._depths.move_to_end(view)
+                return self._depths[view]
+            array = self._read_map(self.depth_path(view), "depth map")
+            self._check_camera(view, array.shape)
+            depth = torch.from_numpy(array).to(self.device).nan_to_num_(nan=0.0, posinf=0.0, neginf=0.0)
+            self._depths[view] = depth
+            while len(self._depths) > self.cache_size:
+                self._depths.popitem(last=False)
+            return depth
+
+    def pixel_coordinates(self, height: int, width: int) -> Tensor:
+        """(2, height * width) float32 x and y of every pixel of a map, row-major, on the device."""
+        with self._lock:
+            if (height, width) not in self._pixel_grids:
+                ys, xs = torch.meshgrid(torch.arange(height, dtype=torch.float32, device=self.device),
+                                        torch.arange(width, dtype=torch.float32, device=self.device), indexing="ij")
+                self._pixel_grids[height, width] = torch.stack((xs.reshape(-1), ys.reshape(-1)))
+            return self._pixel_grids[height, width]
 
     def confidence(self, view: int) -> Tensor:
         """(H, W) float32 confidence of ``view`` on the device; must match the depth map's size."""

@@ -82,22 +82,31 @@ def _grid_sample_zero(maps: Tensor, grid: Tensor) -> Tensor:
 class RoundTrip:
     """Reference pixels after the trip through each source view and back.
 
-    ``pixels`` (2, S, N): x and y of where the source's surface point lands in the reference
-    image; ``depth`` (S, N): its depth in the reference camera. A reference pixel whose
-    projection misses a source (or meets zero depth there) comes back as the source camera's
-    centre, as in the reference implementation, and fails any sensible consistency test.
+    ``homogeneous`` (3, S, N): ``(x z, y z, z)`` of where the source's surface point lands in the
+    reference image, ``z`` its depth in the reference camera. A reference pixel whose projection
+    misses a source (or meets zero depth there) comes back as the source camera's centre, as in
+    the reference implementation, and fails any sensible consistency test.
     """
 
-    pixels: Tensor
-    depth: Tensor
+    homogeneous: Tensor
+
+    @property
+    def depth(self) -> Tensor:
+        """(S, N) depth in the reference camera."""
+        return self.homogeneous[2]
+
+    @property
+    def pixels(self) -> Tensor:
+        """(2, S, N) x and y in the reference image."""
+        return self.homogeneous[0:2] / self.homogeneous[2]
 
     @property
     def x(self) -> Tensor:
-        return self.pixels[0]
+        return self.homogeneous[0] / self.homogeneous[2]
 
     @property
     def y(self) -> Tensor:
-        return self.pixels[1]
+        return self.homogeneous[1] / self.homogeneous[2]
 
 
 @dataclass(frozen=True)
@@ -193,17 +202,24 @@ def reproject_through_sources(
     divisions; every intermediate is planar (component-major), so nothing is interleaved.
     """
     num_sources = cameras.num_sources
-    lifted = torch.stack((ref_pixels[0] * ref_depth, ref_pixels[1] * ref_depth, ref_depth,
-                          torch.ones_like(ref_depth)))  # (4, N)
-    rows = torch.mm(cameras.forward, lifted).view(cameras.num_rows, num_sources, -1)
+    # (N, 4), used transposed: for a product with an inner size of 4, BLAS is much faster with
+    # the pixel operand in this layout than with a (4, N) one
+    lifted = torch.empty(ref_depth.shape[0], 4, dtype=ref_depth.dtype, device=ref_depth.device)
+    torch.mul(ref_pixels[0], ref_depth, out=lifted[:, 0])
+    torch.mul(ref_pixels[1], ref_depth, out=lifted[:, 1])
+    lifted[:, 2] = ref_depth
+    lifted[:, 3] = 1.0
+    rows = torch.mm(cameras.forward, lifted.t()).view(cameras.num_rows, num_sources, -1)
     w = rows[2]
-    grid = (rows[0:2] / w).permute(1, 2, 0)  # (S, N, 2), a strided view of (2, S, N)
+    # in place from here on: the intermediates stay in cache instead of new memory per step
+    grid = rows[0:2].div_(w).permute(1, 2, 0)  # (S, N, 2), a strided view of (2, S, N)
     if isinstance(src_depths, Tensor):
         sampled = _grid_sample_zero(src_depths, grid)
     else:
         sampled = torch.cat([_grid_sample_zero(d[None], grid[s : s + 1]) for s, d in enumerate(src_depths)])
-    back = torch.addcmul(cameras.back_offset, rows[3:], sampled.div_(w))  # (3, S, N)
-    return RoundTrip(pixels=back[0:2].div_(back[2]), depth=back[2])
+    back = rows[3:]
+    torch.addcmul(cameras.back_offset, back, sampled.div_(w), out=back)  # (3, S, N)
+    return RoundTrip(homogeneous=back)
 
 
 def reprojection_errors(trip: RoundTrip, ref_pixels: Tensor, ref_depth: Tensor) -> tuple[Tensor, Tensor]:
@@ -212,8 +228,8 @@ def reprojection_errors(trip: RoundTrip, ref_pixels: Tensor, ref_depth: Tensor) 
     ``trip`` (S, N) tensors, ``ref_pixels`` (2, N), ``ref_depth`` (N,) -> ``dist`` (S, N)
     ``|reprojected pixel - pixel|`` and ``rel`` (S, N) ``|reprojected depth - depth| / depth``.
     """
-    offset = trip.pixels - ref_pixels[:, None, :]  # (2, S, N)
-    offset.mul_(offset)
-    dist = offset[0].add_(offset[1]).sqrt_()
+    back = trip.homogeneous
+    offset = torch.addcdiv(-ref_pixels[:, None, :], back[0:2], back[2])  # (2, S, N): x z / z - x, one pass
+    dist = torch.mul(offset[0], offset[0]).addcmul_(offset[1], offset[1]).sqrt_()
     rel = (trip.depth - ref_depth).abs_().div_(ref_depth)
     return dist, rel

@@ -178,12 +178,13 @@ def read_pfm(path: str | Path) -> np.ndarray:
     scale = float(match.group(4))
     dtype = np.dtype("<f4" if scale < 0 else ">f4")
     expected = width * height * channels * 4
-    payload = data[header_end:]
-    if len(payload) < expected:
-        raise InputError(f"truncated PFM file ({len(payload)} of {expected} data bytes)", path)
-    array = np.frombuffer(payload[:expected], dtype=dtype).astype(np.float32)
+    available = len(data) - header_end
+    if available < expected:
+        raise InputError(f"truncated PFM file ({available} of {expected} data bytes)", path)
+    array = np.frombuffer(data, dtype=dtype, count=expected // 4, offset=header_end)
     shape = (height, width, 3) if channels == 3 else (height, width)
-    return np.ascontiguousarray(np.flipud(array.reshape(shape)))
+    # one copy: flipped to top row first, native float32
+    return np.flipud(array.reshape(shape)).astype(np.float32, order="C")
 
 
 def read_npy(path: str | Path) -> np.ndarray:

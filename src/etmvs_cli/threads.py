@@ -1,0 +1,66 @@
+"""Running independent pieces of CPU work side by side in threads.
+
+Small tensor operations (a few hundred thousand elements, as in depth-map fusion) barely gain
+from PyTorch's intra-op threads: each operation splits its loop, wakes the pool and waits for
+it, and the Python between operations runs on one core. Giving each of several items (views)
+its own thread, each running its operations on one core, keeps every core busy instead. PyTorch
+releases the GIL inside its kernels, and so do the NumPy and OpenCV file readers.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
+from contextlib import contextmanager
+from typing import TypeVar
+
+import torch
+
+Item = TypeVar("Item")
+Result = TypeVar("Result")
+
+
+@contextmanager
+def intra_op_threads(count: int) -> Iterator[None]:
+    """Within the block, PyTorch operations use ``count`` threads; the previous count after it.
+
+    The setting is process-wide (``torch.set_num_threads``), so it also applies to any other
+    thread of the process that runs PyTorch operations meanwhile.
+    """
+    previous = torch.get_num_threads()
+    if count == previous:
+        yield
+        return
+    torch.set_num_threads(count)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
+
+
+def ordered_map(function: Callable[[Item], Result], items: Iterable[Item], workers: int) -> Iterator[Result]:
+    """``function(item)`` for each item, yielded in the order of ``items``.
+
+    With ``workers > 1`` the calls run in that many threads, at most ``2 * workers`` items ahead
+    of the consumer (so finished results do not pile up); with one worker they run inline. An
+    exception is raised where its item is reached; the items not yet started are dropped and
+    those running are waited for.
+    """
+    if workers <= 1:
+        for item in items:
+            yield function(item)
+        return
+    pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="etmvs")
+    pending: deque[Future] = deque()
+    try:
+        for item in items:
+            pending.append(pool.submit(function, item))
+            if len(pending) >= 2 * workers:
+                yield pending.popleft().result()
+        while pending:
+            yield pending.popleft().result()
+    finally:
+        for future in pending:
+            future.cancel()
+        pool.shutdown(wait=True)
