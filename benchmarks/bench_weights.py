@@ -17,6 +17,7 @@ first four sources within 1 pixel and 1% depth (the fusion check).
     python benchmarks/bench_weights.py                       # bundled weights, 4 held-out scenes
     python benchmarks/bench_weights.py --weights runs/x/weights.ckpt --scenes 8 --size 256x320
     python benchmarks/bench_weights.py --real ../shared/reference/fixtures/scene_dino
+    python benchmarks/bench_weights.py --weights new.ckpt --compare src/etmvs_cli/weights/old.ckpt
 """
 
 from __future__ import annotations
@@ -32,6 +33,8 @@ from pathlib import Path
 def _parse() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--weights", type=Path, default=None, help="checkpoint to test (default: bundled)")
+    parser.add_argument("--compare", type=Path, action="append", default=[],
+                        help="another checkpoint scored in the same run (repeatable), e.g. an earlier version")
     parser.add_argument("--data", type=Path, default=None, help="held-out MVSNet-layout data with depth_gt/ "
                         "(default: render --scenes scenes with --seed into a temporary folder)")
     parser.add_argument("--scenes", type=int, default=4)
@@ -200,14 +203,17 @@ def main() -> int:
     trained = load_checkpoint(weights).to(device).eval()
     torch.manual_seed(0)
     untrained = ETMVSNet().to(device).eval()
-    methods = {
-        "trained": lambda s: network_depth(trained, s, device),
+    methods = {"trained": lambda s: network_depth(trained, s, device)}
+    for other in ARGS.compare:
+        model = load_checkpoint(other).to(device).eval()
+        methods[other.stem] = lambda s, model=model: network_depth(model, s, device)
+    methods |= {
         "untrained": lambda s: network_depth(untrained, s, device),
         "plane sweep": lambda s: plane_sweep_zncc(s["images"], s["proj_matrices"][3], float(s["depth_min"]),
                                                   float(s["depth_max"])),
     }
     height, width = (int(v) for v in ARGS.size.lower().split("x"))
-    print(f"weights: {weights}")
+    print(f"weights: {weights}" + "".join(f"; compared with {p}" for p in ARGS.compare))
     with tempfile.TemporaryDirectory() as tmp:
         data = ARGS.data
         if data is None:
@@ -220,10 +226,10 @@ def main() -> int:
         result = held_out(data, methods, device)
     base = result["methods"]["plane sweep"]
     print(f"\nheld-out synthetic views: {result['views']} ({ARGS.views} views each)")
-    print(f"{'method':<12} {'within 1%':>10} {'within 2%':>10} {'mean rel err':>13} {'s/view':>8}   "
+    print(f"{'method':<16} {'within 1%':>10} {'within 2%':>10} {'mean rel err':>13} {'s/view':>8}   "
           f"{'x sweep (1%)':>12} {'x sweep (rel err)':>17}")
     for name, m in result["methods"].items():
-        print(f"{name:<12} {m['within_1pct']:>10.4f} {m['within_2pct']:>10.4f} {m['rel_error']:>13.4f} "
+        print(f"{name:<16} {m['within_1pct']:>10.4f} {m['within_2pct']:>10.4f} {m['rel_error']:>13.4f} "
               f"{m['seconds_per_view']:>8.2f}   {m['within_1pct'] / base['within_1pct']:>12.2f} "
               f"{m['rel_error'] / base['rel_error']:>17.2f}")
     if ARGS.real is not None:
@@ -233,7 +239,7 @@ def main() -> int:
         for name, method in methods.items():
             started = time.perf_counter()
             share = agreement(ARGS.real, method, max_h, max_w, ARGS.views)
-            print(f"{name:<12} {share:>8.4f}   ({time.perf_counter() - started:.0f} s)")
+            print(f"{name:<16} {share:>8.4f}   ({time.perf_counter() - started:.0f} s)")
     return 0
 
 
