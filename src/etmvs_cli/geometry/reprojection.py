@@ -22,7 +22,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 
-def relative_pose(extrinsic_from: Tensor, extrinsic_to: Tensor) -> Tensor:
+def camera_to_camera(extrinsic_from: Tensor, extrinsic_to: Tensor) -> Tensor:
     """The transform from camera ``from`` coordinates to camera ``to`` coordinates.
 
     ``extrinsic_from`` (..., 4, 4), ``extrinsic_to`` (..., 4, 4) world-to-camera, broadcast
@@ -166,8 +166,8 @@ def round_trip_cameras(
         raise ValueError("intrinsic matrices must have the last row (0, 0, 1)")
     k_ref, e_ref = ref_intrinsic.to(f64), ref_extrinsic.to(f64)
     k_src, e_src = src_intrinsics.to(f64), src_extrinsics.to(f64)
-    ref_to_src = relative_pose(e_ref[None], e_src)  # (S, 4, 4)
-    src_to_ref = relative_pose(e_src, e_ref[None])  # (S, 4, 4)
+    ref_to_src = camera_to_camera(e_ref[None], e_src)  # (S, 4, 4)
+    src_to_ref = camera_to_camera(e_src, e_ref[None])  # (S, 4, 4)
     lift_ref = torch.linalg.inv(k_ref)  # (3, 3)
     lift_src = torch.linalg.inv(k_src)  # (S, 3, 3)
     grids = torch.stack([pixel_to_grid(h, w, device=device) for h, w in src_sizes])  # (S, 3, 3)
