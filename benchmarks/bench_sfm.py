@@ -7,7 +7,10 @@ from their centroid), then the time of each step. As a baseline, in the same pro
 pycolmap with its default options (extract_features, match_exhaustive, incremental_mapping)
 on the same photos and prints how many images that registers, and the time ratio.
 
-    python benchmarks/bench_sfm.py [--images DIR] [--threads N] [--seed S] [--no-baseline]
+    python benchmarks/bench_sfm.py [--images DIR] [--threads N] [--seed S] [--no-baseline] [--known-intrinsics]
+
+With ``--known-intrinsics`` the calibration's K of the first image is given to the mapper
+(``SfmOptions.intrinsics``, as ``--intrinsics`` does): only poses and points are estimated.
 
 DIR defaults to ../shared/data/middlebury_dino beside the checkout.
 """
@@ -59,6 +62,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--max-image-size", type=int, default=1600)
     parser.add_argument("--no-baseline", action="store_true")
+    parser.add_argument("--known-intrinsics", action="store_true", help="give the mapper the calibrated K")
     args = parser.parse_args()
 
     calibration = next(args.images.glob("*_par.txt"), None)
@@ -68,7 +72,10 @@ def main() -> None:
     folder = scan_images(args.images)
     work = Path(tempfile.mkdtemp(prefix="bench_sfm_"))
     try:
-        options = SfmOptions(num_threads=args.threads, seed=args.seed, max_image_size=args.max_image_size)
+        k = truth[folder.names[0]].K
+        intrinsics = (k[0, 0], k[1, 1], k[0, 2], k[1, 2]) if args.known_intrinsics else None
+        options = SfmOptions(num_threads=args.threads, seed=args.seed, max_image_size=args.max_image_size,
+                             intrinsics=intrinsics)
         started = time.perf_counter()
         result = run_sfm(args.images, work / "sfm", options, folder=folder)
         ours = time.perf_counter() - started

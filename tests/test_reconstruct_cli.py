@@ -68,7 +68,18 @@ def test_missing_folder_and_bad_options(tmp_path):
     assert_one_line_error(run_cli("sfm", photos, "--workspace", tmp_path / "ws", "--matcher", "magic"), "--matcher")
     assert_one_line_error(run_cli("sfm", photos, "--workspace", tmp_path / "ws", "--from", "depth"), "--from")
     assert_one_line_error(run_cli("sfm", photos, "--workspace", tmp_path / "ws", "--bbox", "1,2,3"), "--bbox")
+    ws = ("--workspace", tmp_path / "ws")
+    assert_one_line_error(run_cli("sfm", photos, *ws, "--intrinsics", "300,300,160"), "--intrinsics", "four numbers")
+    assert_one_line_error(run_cli("sfm", photos, *ws, "--intrinsics", "300,300,160,120", "--camera-model", "PINHOLE"),
+                          "--intrinsics", "drop --camera-model")
     assert not (tmp_path / "ws" / "summary.json").exists()
+
+
+def test_intrinsics_that_do_not_fit_the_photos(tmp_path):
+    photos = noise_photos(tmp_path / "photos", 3)
+    result = run_cli("sfm", photos, "--workspace", tmp_path / "ws", "--intrinsics", "300,300,900,120")
+    assert_one_line_error(result, "principal point (900, 120)", "320 x 240")
+    assert not (tmp_path / "ws" / "sfm" / "database.db").exists()  # stopped before any SfM work
 
 
 def test_missing_weights_fail_before_any_work(tmp_path):

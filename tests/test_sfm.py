@@ -111,6 +111,32 @@ def test_sfm_registers_the_dino_subset_close_to_the_calibration(dino_sfm, dino_d
 
 
 @pytest.mark.slow
+def test_known_intrinsics_are_kept_and_make_the_poses_closer(dino_dir, tmp_path):
+    import pycolmap
+
+    truth = {c.name: c for c in read_par(dino_dir / "dinoSR_par.txt")}
+    k = truth[SUBSET[0]].K
+    intrinsics = (k[0, 0], k[1, 1], k[0, 2], k[1, 2])
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    for name in SUBSET:
+        shutil.copy(dino_dir / name, photos / name)
+    result = run_sfm(photos, tmp_path / "sfm", SfmOptions(max_image_size=640, num_threads=1, intrinsics=intrinsics))
+    assert result.registered == SUBSET and result.camera_model == "PINHOLE"
+    cameras = list(pycolmap.Reconstruction(tmp_path / "sfm" / "sparse").cameras.values())
+    assert len(cameras) == 1
+    np.testing.assert_allclose(cameras[0].params, intrinsics, rtol=0, atol=1e-9)  # not refined
+    model = read_colmap_model(result.model_dir, result.image_dir)
+    errors = pose_errors(
+        model.names, model.extrinsics[:, :3, :3], model.extrinsics[:, :3, 3],
+        np.array([truth[n].R for n in model.names]), np.array([truth[n].t for n in model.names]),
+    )
+    # self-calibrated: up to about 3 deg (test above); with the calibrated K about 1 deg
+    assert errors.rotation_deg.max() < 2.0
+    assert errors.center_error.max() < 0.02
+
+
+@pytest.mark.slow
 def test_merge_into_places_a_partial_model(dino_sfm):
     """Split the reconstruction into two overlapping partial models, move one by a known
     similarity, and check the merge puts its cameras back where they were."""

@@ -13,6 +13,7 @@ Output layout under ``SFM_DIR``::
 from __future__ import annotations
 
 import contextlib
+import math
 import re
 import shutil
 import time
@@ -37,6 +38,7 @@ CAMERA_MODES = ("auto", "single", "per-image")
 CAMERA_MODELS = ("auto", "SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
 #: The two camera models ``auto`` maps with (the better result is kept).
 AUTO_FIRST_MODEL, AUTO_SECOND_MODEL = "SIMPLE_RADIAL", "SIMPLE_PINHOLE"
+KNOWN_INTRINSICS_MODEL = "PINHOLE"  # fx, fy, cx, cy
 
 
 @dataclass
@@ -51,8 +53,11 @@ class SfmOptions:
     both as ``SIMPLE_RADIAL`` and as ``SIMPLE_PINHOLE``, keeping the better model
     (:func:`map_images`). ``camera_mode``:
     ``single`` (one camera shared by all images), ``per-image``, or ``auto`` (shared when all
-    images have the same size). ``merge_models``: join partial models that share at least two
-    images into the largest. ``seed``: for RANSAC and the mapper. ``num_threads``: -1 = all.
+    images have the same size). ``intrinsics``: ``(fx, fy, cx, cy)`` in pixels of the photos, for
+    a calibrated camera: one ``PINHOLE`` camera for all images, kept fixed by bundle adjustment
+    (only poses and points are estimated). ``merge_models``: join partial models that share at
+    least two images into the largest. ``seed``: for RANSAC and the mapper. ``num_threads``:
+    -1 = all.
     """
 
     max_image_size: int = 1600
@@ -62,6 +67,7 @@ class SfmOptions:
     sequential_overlap: int = 10
     camera_model: str = "auto"
     camera_mode: str = "auto"
+    intrinsics: tuple[float, float, float, float] | None = None
     merge_models: bool = True
     seed: int = 0
     num_threads: int = -1
@@ -78,6 +84,11 @@ class SfmOptions:
             raise InputError(f"--camera-mode must be one of {', '.join(CAMERA_MODES)}, got {self.camera_mode!r}")
         if self.camera_model not in CAMERA_MODELS:
             raise InputError(f"--camera-model must be one of {', '.join(CAMERA_MODELS)}, got {self.camera_model!r}")
+        if self.intrinsics is not None:
+            if len(self.intrinsics) != 4 or not all(math.isfinite(v) and v > 0 for v in self.intrinsics):
+                raise InputError(f"--intrinsics must be four positive numbers fx,fy,cx,cy, got {self.intrinsics}")
+            if self.camera_model != "auto" or self.camera_mode == "per-image":
+                raise InputError("--intrinsics sets one shared PINHOLE camera; drop --camera-model / --camera-mode")
         if self.sequential_overlap < 1:
             raise InputError(f"sequential overlap must be at least 1, got {self.sequential_overlap}")
 
@@ -246,13 +257,17 @@ def _mapping_options(options: SfmOptions):
     mapping.mapper.abs_pose_min_inlier_ratio = 0.1
     mapping.mapper.init_min_tri_angle = 8.0
     mapping.triangulation.ignore_two_view_tracks = False
+    if options.intrinsics is not None:  # a calibrated camera: bundle adjustment keeps it
+        mapping.ba_refine_focal_length = False
+        mapping.ba_refine_principal_point = False
+        mapping.ba_refine_extra_params = False
     return mapping
 
 
 def _camera_mode(options: SfmOptions, folder: ImageFolder):
     import pycolmap
 
-    if options.camera_mode == "single":
+    if options.camera_mode == "single" or options.intrinsics is not None:
         return pycolmap.CameraMode.SINGLE
     if options.camera_mode == "per-image":
         return pycolmap.CameraMode.PER_IMAGE
@@ -260,16 +275,37 @@ def _camera_mode(options: SfmOptions, folder: ImageFolder):
     return pycolmap.CameraMode.SINGLE if same_size else pycolmap.CameraMode.PER_IMAGE
 
 
+def _first_camera_model(options: SfmOptions) -> str:
+    """The camera model the images are imported with (and the only one unless ``auto``)."""
+    if options.intrinsics is not None:
+        return KNOWN_INTRINSICS_MODEL
+    return AUTO_FIRST_MODEL if options.camera_model == "auto" else options.camera_model
+
+
+def _check_intrinsics(intrinsics: tuple[float, float, float, float], folder: ImageFolder) -> None:
+    sizes = {folder.sizes[n] for n in folder.names}
+    if len(sizes) != 1:
+        raise InputError(f"--intrinsics describe one camera, but the photos have {len(sizes)} sizes", folder.root)
+    (width, height), (_, _, cx, cy) = sizes.pop(), intrinsics
+    if not (cx < width and cy < height):
+        raise InputError(f"--intrinsics principal point ({cx:g}, {cy:g}) lies outside the {width} x {height} photos",
+                         folder.root)
+
+
 def extract_features(folder: ImageFolder, database: Path, options: SfmOptions) -> None:
     """Import the images into a fresh COLMAP database and extract SIFT features."""
     import pycolmap
 
+    if options.intrinsics is not None:
+        _check_intrinsics(options.intrinsics, folder)
     database.parent.mkdir(parents=True, exist_ok=True)
     if database.exists():
         database.unlink()
     pycolmap.Database.open(database).close()
     reader = pycolmap.ImageReaderOptions()
-    reader.camera_model = AUTO_FIRST_MODEL if options.camera_model == "auto" else options.camera_model
+    reader.camera_model = _first_camera_model(options)
+    if options.intrinsics is not None:
+        reader.camera_params = ",".join(repr(float(v)) for v in options.intrinsics)
     mode = _camera_mode(options, folder)
     # Importing first gives image ids in name order, whatever the extraction threads do.
     pycolmap.import_images(database, folder.root, camera_mode=mode, image_names=folder.names, options=reader)
@@ -337,9 +373,9 @@ def map_images(database: Path, folder: ImageFolder, sfm_dir: Path, options: SfmO
     distortion parameter can absorb a wrong focal length and lead the radial run into a
     consistent-looking but wrong model with few points.)
     """
-    first = AUTO_FIRST_MODEL if options.camera_model == "auto" else options.camera_model
+    first = _first_camera_model(options)
     models = incremental_models(database, folder.root, sfm_dir / "models", options)
-    if options.camera_model != "auto":
+    if options.camera_model != "auto" or options.intrinsics is not None:
         return models, first
     retry_db = sfm_dir / "database_pinhole.db"
     shutil.copyfile(database, retry_db)
@@ -489,7 +525,7 @@ def merge_models(models: list, database: Path, image_dir: Path, out_dir: Path, o
         step_dir.mkdir(parents=True)
         current = pycolmap.triangulate_points(
             _with_poses(poses, cameras, names), database, image_dir, step_dir,
-            clear_points=True, options=_mapping_options(options), refine_intrinsics=True,
+            clear_points=True, options=_mapping_options(options), refine_intrinsics=options.intrinsics is None,
         )
         current.write(step_dir)
         joined += 1

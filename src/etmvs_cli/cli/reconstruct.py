@@ -55,6 +55,15 @@ def parse_range(value: str | None, option: str) -> tuple[float, float] | None:
     return numbers[0], numbers[1]
 
 
+def parse_intrinsics(value: str | None) -> tuple[float, float, float, float] | None:
+    if value is None:
+        return None
+    numbers = parse_float_list(value, "--intrinsics")
+    if len(numbers) != 4:
+        fail(f"--intrinsics: expected four numbers fx,fy,cx,cy, got {value!r}")
+    return tuple(numbers)
+
+
 def parse_bbox(value: str | None) -> tuple[float, ...] | None:
     if value is None:
         return None
@@ -86,12 +95,13 @@ def print_summary(summary: dict, workspace: Path) -> None:
     console.print(f"  summary       {workspace / 'summary.json'}")
 
 
-def sfm_options(max_image_size, max_features, matcher, camera_model, camera_mode, seed, threads, verbose):
+def sfm_options(max_image_size, max_features, matcher, camera_model, camera_mode, intrinsics, seed, threads,
+                verbose):
     from etmvs_cli.sfm import SfmOptions
 
     return SfmOptions(max_image_size=max_image_size, max_features=max_features, matcher=matcher,
-                      camera_model=camera_model, camera_mode=camera_mode, seed=seed, num_threads=threads,
-                      verbose=verbose)
+                      camera_model=camera_model, camera_mode=camera_mode, intrinsics=parse_intrinsics(intrinsics),
+                      seed=seed, num_threads=threads, verbose=verbose)
 
 
 def scene_options(num_sources, depth_range, bbox):
@@ -108,6 +118,7 @@ MAX_IMAGE_SIZE_OPT = typer.Option(1600, "--max-image-size", help="Longest image 
 MAX_FEATURES_OPT = typer.Option(8192, "--max-features", help="SIFT features per image at most.")
 MATCHER_OPT = typer.Option("auto", "--matcher", help="auto (exhaustive up to 100 images, sequential beyond for numbered video frames), exhaustive or sequential.")
 CAMERA_MODEL_OPT = typer.Option("auto", "--camera-model", help="auto (maps with SIMPLE_RADIAL and with SIMPLE_PINHOLE cameras, keeps the model that registers and explains more), or one COLMAP model: SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL, OPENCV.")
+INTRINSICS_OPT = typer.Option(None, "--intrinsics", help="fx,fy,cx,cy of a calibrated camera, in pixels of the photos (all one size): one PINHOLE camera, kept fixed; only poses and points are estimated.")
 CAMERA_MODE_OPT = typer.Option("auto", "--camera-mode", help="auto (one shared camera when all images have the same size), single or per-image.")
 SEED_OPT = typer.Option(0, "--seed", help="Random seed of RANSAC and the mapper.")
 THREADS_OPT = typer.Option(-1, "--threads", help="CPU threads for structure from motion (-1: all). With 1 the poses are exactly reproducible.")
@@ -137,6 +148,7 @@ def reconstruct(
     matcher: str = MATCHER_OPT,
     camera_model: str = CAMERA_MODEL_OPT,
     camera_mode: str = CAMERA_MODE_OPT,
+    intrinsics: str = INTRINSICS_OPT,
     seed: int = SEED_OPT,
     threads: int = THREADS_OPT,
     num_sources: int = NUM_SOURCES_OPT,
@@ -157,7 +169,8 @@ def reconstruct(
     )
 
     options = PipelineOptions(
-        sfm=sfm_options(max_image_size, max_features, matcher, camera_model, camera_mode, seed, threads, verbose),
+        sfm=sfm_options(max_image_size, max_features, matcher, camera_model, camera_mode, intrinsics, seed, threads,
+                        verbose),
         scene=scene_options(num_sources, depth_range, bbox),
         depth=DepthStageOptions(weights=weights, device=device, num_views=num_views, max_width=max_width,
                                 max_height=max_height),

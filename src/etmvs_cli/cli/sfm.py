@@ -14,6 +14,7 @@ from etmvs_cli.cli.reconstruct import (
     CAMERA_MODEL_OPT,
     DEPTH_RANGE_OPT,
     IMAGES_ARG,
+    INTRINSICS_OPT,
     MATCHER_OPT,
     MAX_FEATURES_OPT,
     MAX_IMAGE_SIZE_OPT,
@@ -40,6 +41,7 @@ def sfm(
     matcher: str = MATCHER_OPT,
     camera_model: str = CAMERA_MODEL_OPT,
     camera_mode: str = CAMERA_MODE_OPT,
+    intrinsics: str = INTRINSICS_OPT,
     seed: int = SEED_OPT,
     threads: int = THREADS_OPT,
     num_sources: int = NUM_SOURCES_OPT,
@@ -57,7 +59,8 @@ def sfm(
     if from_stage not in (None, "poses", "views"):
         raise InputError(f"--from must be poses or views here, got {from_stage!r}")
     options = PipelineOptions(
-        sfm=sfm_options(max_image_size, max_features, matcher, camera_model, camera_mode, seed, threads, verbose),
+        sfm=sfm_options(max_image_size, max_features, matcher, camera_model, camera_mode, intrinsics, seed, threads,
+                        verbose),
         scene=scene_options(num_sources, depth_range, bbox),
     )
     with progress_bar() as bars:
