@@ -196,7 +196,7 @@ def reproject_through_sources(
 
     ``ref_pixels`` (2, N) x, y; ``ref_depth`` (N,); ``cameras`` from :func:`round_trip_cameras`;
     ``src_depths`` the S source maps, as one (S, H, W) tensor or a list of (H_s, W_s) maps (sizes
-    as given to :func:`round_trip_cameras`). Returns (S, N) tensors.
+    as given to :func:`round_trip_cameras`). Returns a :class:`RoundTrip` of (3, S, N).
 
     Work per pixel and source: one row of a small matrix product, one bilinear sample, a few
     divisions; every intermediate is planar (component-major), so nothing is interleaved.
@@ -225,7 +225,7 @@ def reproject_through_sources(
 def reprojection_errors(trip: RoundTrip, ref_pixels: Tensor, ref_depth: Tensor) -> tuple[Tensor, Tensor]:
     """Pixel distance and relative depth difference of a round trip.
 
-    ``trip`` (S, N) tensors, ``ref_pixels`` (2, N), ``ref_depth`` (N,) -> ``dist`` (S, N)
+    ``trip`` of S sources and N pixels, ``ref_pixels`` (2, N), ``ref_depth`` (N,) -> ``dist`` (S, N)
     ``|reprojected pixel - pixel|`` and ``rel`` (S, N) ``|reprojected depth - depth| / depth``.
     """
     back = trip.homogeneous
