@@ -69,7 +69,7 @@ def test_missing_folder_and_bad_options(tmp_path):
     assert_one_line_error(run_cli("sfm", photos, "--workspace", tmp_path / "ws", "--from", "depth"), "--from")
     assert_one_line_error(run_cli("sfm", photos, "--workspace", tmp_path / "ws", "--bbox", "1,2,3"), "--bbox")
     ws = ("--workspace", tmp_path / "ws")
-    assert_one_line_error(run_cli("sfm", photos, *ws, "--intrinsics", "300,300,160"), "--intrinsics", "four numbers")
+    assert_one_line_error(run_cli("sfm", photos, *ws, "--intrinsics", "300,300,160"), "--intrinsics", "4 numbers fx,fy,cx,cy")
     assert_one_line_error(run_cli("sfm", photos, *ws, "--intrinsics", "300,300,160,120", "--camera-model", "PINHOLE"),
                           "--intrinsics", "drop --camera-model")
     assert not (tmp_path / "ws" / "summary.json").exists()

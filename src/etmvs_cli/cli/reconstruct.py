@@ -46,30 +46,14 @@ class StageBars(Progress):
         self.bars.console.print(f"[yellow]note[/]: {message}", soft_wrap=True)
 
 
-def parse_range(value: str | None, option: str) -> tuple[float, float] | None:
+def parse_numbers(value: str | None, option: str, names: str) -> tuple[float, ...] | None:
+    """``"1,2,3"`` -> ``(1.0, 2.0, 3.0)`` with as many numbers as ``names`` ("fx,fy,cx,cy") lists."""
     if value is None:
         return None
     numbers = parse_float_list(value, option)
-    if len(numbers) != 2:
-        fail(f"{option}: expected MIN,MAX, got {value!r}")
-    return numbers[0], numbers[1]
-
-
-def parse_intrinsics(value: str | None) -> tuple[float, float, float, float] | None:
-    if value is None:
-        return None
-    numbers = parse_float_list(value, "--intrinsics")
-    if len(numbers) != 4:
-        fail(f"--intrinsics: expected four numbers fx,fy,cx,cy, got {value!r}")
-    return tuple(numbers)
-
-
-def parse_bbox(value: str | None) -> tuple[float, ...] | None:
-    if value is None:
-        return None
-    numbers = parse_float_list(value, "--bbox")
-    if len(numbers) != 6:
-        fail(f"--bbox: expected six numbers xmin,ymin,zmin,xmax,ymax,zmax, got {value!r}")
+    count = len(names.split(","))
+    if len(numbers) != count:
+        fail(f"{option}: expected {count} numbers {names}, got {value!r}")
     return tuple(numbers)
 
 
@@ -100,15 +84,15 @@ def sfm_options(max_image_size, max_features, matcher, camera_model, camera_mode
     from etmvs_cli.sfm import SfmOptions
 
     return SfmOptions(max_image_size=max_image_size, max_features=max_features, matcher=matcher,
-                      camera_model=camera_model, camera_mode=camera_mode, intrinsics=parse_intrinsics(intrinsics),
+                      camera_model=camera_model, camera_mode=camera_mode, intrinsics=parse_numbers(intrinsics, "--intrinsics", "fx,fy,cx,cy"),
                       seed=seed, num_threads=threads, verbose=verbose)
 
 
 def scene_options(num_sources, depth_range, bbox):
     from etmvs_cli.scene_writer import SceneOptions
 
-    return SceneOptions(num_sources=num_sources, depth_range=parse_range(depth_range, "--depth-range"),
-                        bbox=parse_bbox(bbox))
+    return SceneOptions(num_sources=num_sources, depth_range=parse_numbers(depth_range, "--depth-range", "MIN,MAX"),
+                        bbox=parse_numbers(bbox, "--bbox", "xmin,ymin,zmin,xmax,ymax,zmax"))
 
 
 # Options shared with ``etmvs sfm`` (defined once, used by both commands).
