@@ -35,6 +35,8 @@ def _parse() -> argparse.Namespace:
     parser.add_argument("--weights", type=Path, default=None, help="checkpoint to test (default: bundled)")
     parser.add_argument("--compare", type=Path, action="append", default=[],
                         help="another checkpoint scored in the same run (repeatable), e.g. an earlier version")
+    parser.add_argument("--skip", action="append", default=[], choices=["untrained", "plane sweep"],
+                        help="leave out a baseline (repeatable), e.g. when its numbers are known from an earlier run")
     parser.add_argument("--data", type=Path, default=None, help="held-out MVSNet-layout data with depth_gt/ "
                         "(default: render --scenes scenes with --seed into a temporary folder)")
     parser.add_argument("--scenes", type=int, default=4)
@@ -212,6 +214,8 @@ def main() -> int:
         "plane sweep": lambda s: plane_sweep_zncc(s["images"], s["proj_matrices"][3], float(s["depth_min"]),
                                                   float(s["depth_max"])),
     }
+    for name in ARGS.skip:
+        del methods[name]
     height, width = (int(v) for v in ARGS.size.lower().split("x"))
     print(f"weights: {weights}" + "".join(f"; compared with {p}" for p in ARGS.compare))
     with tempfile.TemporaryDirectory() as tmp:
@@ -224,14 +228,15 @@ def main() -> int:
             print(f"rendered {ARGS.scenes} held-out scenes (seed {ARGS.seed}, {height} x {width}) in "
                   f"{time.perf_counter() - started:.1f} s")
         result = held_out(data, methods, device)
-    base = result["methods"]["plane sweep"]
+    base = result["methods"].get("plane sweep")
     print(f"\nheld-out synthetic views: {result['views']} ({ARGS.views} views each)")
-    print(f"{'method':<16} {'within 1%':>10} {'within 2%':>10} {'mean rel err':>13} {'s/view':>8}   "
-          f"{'x sweep (1%)':>12} {'x sweep (rel err)':>17}")
+    print(f"{'method':<16} {'within 1%':>10} {'within 2%':>10} {'mean rel err':>13} {'s/view':>8}"
+          + (f"   {'x sweep (1%)':>12} {'x sweep (rel err)':>17}" if base else ""))
     for name, m in result["methods"].items():
+        ratios = (f"   {m['within_1pct'] / base['within_1pct']:>12.2f} {m['rel_error'] / base['rel_error']:>17.2f}"
+                  if base else "")
         print(f"{name:<16} {m['within_1pct']:>10.4f} {m['within_2pct']:>10.4f} {m['rel_error']:>13.4f} "
-              f"{m['seconds_per_view']:>8.2f}   {m['within_1pct'] / base['within_1pct']:>12.2f} "
-              f"{m['rel_error'] / base['rel_error']:>17.2f}")
+              f"{m['seconds_per_view']:>8.2f}" + ratios)
     if ARGS.real is not None:
         max_h, max_w = (int(v) for v in ARGS.real_max_size.lower().split("x"))
         print(f"\nreal scene {ARGS.real} (no ground truth): share of pixels agreeing with >= 2 of 4 sources "
