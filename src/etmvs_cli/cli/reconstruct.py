@@ -84,14 +84,16 @@ def sfm_options(max_image_size, max_features, matcher, camera_model, camera_mode
     from etmvs_cli.sfm import SfmOptions
 
     return SfmOptions(max_image_size=max_image_size, max_features=max_features, matcher=matcher,
-                      camera_model=camera_model, camera_mode=camera_mode, intrinsics=parse_numbers(intrinsics, "--intrinsics", "fx,fy,cx,cy"),
+                      camera_model=camera_model, camera_mode=camera_mode,
+                      intrinsics=parse_numbers(intrinsics, "--intrinsics", "fx,fy,cx,cy"),
                       seed=seed, num_threads=threads, verbose=verbose)
 
 
 def scene_options(num_sources, depth_range, bbox):
     from etmvs_cli.scene_writer import SceneOptions
 
-    return SceneOptions(num_sources=num_sources, depth_range=parse_numbers(depth_range, "--depth-range", "MIN,MAX"),
+    return SceneOptions(num_sources=num_sources,
+                        depth_range=parse_numbers(depth_range, "--depth-range", "MIN,MAX"),
                         bbox=parse_numbers(bbox, "--bbox", "xmin,ymin,zmin,xmax,ymax,zmax"))
 
 

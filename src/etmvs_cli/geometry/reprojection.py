@@ -102,11 +102,11 @@ class RoundTrip:
 
     @property
     def x(self) -> Tensor:
-        return self.homogeneous[0] / self.homogeneous[2]
+        return self.pixels[0]
 
     @property
     def y(self) -> Tensor:
-        return self.homogeneous[1] / self.homogeneous[2]
+        return self.pixels[1]
 
 
 @dataclass(frozen=True)
