@@ -43,6 +43,8 @@ def _parse() -> argparse.Namespace:
     parser.add_argument("--views-per-scene", type=int, default=10)
     parser.add_argument("--refs-per-scene", type=int, default=5, help="reference views scored per scene")
     parser.add_argument("--seed", type=int, default=1000, help="render seed (training uses others)")
+    parser.add_argument("--rig", default="mixed", help="camera rig of the rendered scenes (etmvs synth --rig), "
+                        "e.g. ring for long-lens turntable captures like the dino's")
     parser.add_argument("--size", default="128x192", help="HEIGHTxWIDTH of the held-out images (multiples of 64)")
     parser.add_argument("--views", type=int, default=5, help="views per depth map (reference + sources)")
     parser.add_argument("--real", type=Path, default=None, help="an MVSNet-layout scene without ground truth")
@@ -224,8 +226,8 @@ def main() -> int:
             data = Path(tmp) / "held_out"
             started = time.perf_counter()
             generate(data, SynthOptions(scenes=ARGS.scenes, views=ARGS.views_per_scene, height=height, width=width,
-                                        seed=ARGS.seed))
-            print(f"rendered {ARGS.scenes} held-out scenes (seed {ARGS.seed}, {height} x {width}) in "
+                                        seed=ARGS.seed, rig=ARGS.rig))
+            print(f"rendered {ARGS.scenes} held-out scenes (seed {ARGS.seed}, rig {ARGS.rig}, {height} x {width}) in "
                   f"{time.perf_counter() - started:.1f} s")
         result = held_out(data, methods, device)
     base = result["methods"].get("plane sweep")

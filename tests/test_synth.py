@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import json
 from pathlib import Path
 
 import cv2
@@ -18,7 +19,7 @@ from etmvs_cli.training.synth.generate import raw_depth_camera
 from etmvs_cli.training.synth.render import Renderer
 from etmvs_cli.training.synth.rigs import Camera, look_at, pinhole
 from etmvs_cli.training.synth.scene import Surface, SynthScene
-from etmvs_cli.training.synth.textures import make_texture, pink_noise
+from etmvs_cli.training.synth.textures import TextureStyle, make_texture, pink_noise
 
 
 def _surface(mesh: o3d.geometry.TriangleMesh, smooth: bool = False) -> Surface:
@@ -177,7 +178,7 @@ def test_synth_command_rejects_a_bad_layout(tmp_path):
     assert "--layout" in result.output
 
 
-@pytest.mark.parametrize("rig", ["dtu", "handheld"])
+@pytest.mark.parametrize("rig", ["dtu", "handheld", "ring"])
 def test_rigs_look_at_the_scene(rig):
     from etmvs_cli.training.synth.rigs import make_rig
 
@@ -205,3 +206,51 @@ def test_half_float_depth_matches_the_pfm_within_its_precision(tmp_path):
     spec = layout.specs()[1]
     loaded = layout.reference_depth(spec, layout.camera(spec, spec.ref))
     assert loaded.depth.dtype == np.float32 and (loaded.mask == (exact > 0)).all()
+
+
+def test_turntable_scenes_have_no_table_and_a_dark_background():
+    from etmvs_cli.training.synth.scene import build_scene
+
+    turntable = build_scene(np.random.default_rng(5), "turntable", TextureStyle(32))
+    on_table = build_scene(np.random.default_rng(5), "object", TextureStyle(32))
+    assert all(s.foreground for s in turntable.surfaces)
+    assert len(on_table.surfaces) == len(turntable.surfaces) + 1 and not on_table.surfaces[-1].foreground
+    assert turntable.background.max() < 0.25 * 0.02 + 1e-12
+
+
+def test_ring_rig_writes_long_lens_views_around_the_object(tmp_path):
+    generate(tmp_path, SynthOptions(scenes=1, views=8, height=48, width=64, supersample=1, seed=5, rig="ring"))
+    scene = tmp_path / "scene_00000"
+    info = json.loads((scene / "scene.json").read_text())
+    assert (info["kind"], info["rig"]) == ("turntable", "ring")
+    cams = [read_cam(scene / "cams" / f"{v:08d}_cam.txt") for v in range(8)]
+    fov = np.degrees(2 * np.arctan(32 / cams[0].intrinsic[0, 0]))
+    assert 8.0 <= fov <= 20.0
+    centres = np.stack([-c.extrinsic[:3, :3].T @ c.extrinsic[:3, 3] for c in cams])
+    # the point nearest to every optical axis: the object the ring turns around
+    projectors = [np.eye(3) - np.outer(c.extrinsic[2, :3], c.extrinsic[2, :3]) for c in cams]
+    middle = np.linalg.solve(sum(projectors), sum(q @ c for q, c in zip(projectors, centres)))
+    radii = np.linalg.norm(centres - middle, axis=1)
+    np.testing.assert_allclose(radii, radii.mean(), rtol=0.05)
+    rays = (centres - middle) / radii[:, None]
+    steps = np.degrees(np.arccos(np.clip(np.sum(rays[1:] * rays[:-1], axis=1), -1, 1)))
+    assert np.all((steps > 7.0) & (steps < 28.0))
+    image = cv2.imread(str(scene / "images" / "00000000.jpg"), cv2.IMREAD_GRAYSCALE)
+    mask = cv2.imread(str(scene / "masks" / "00000000.png"), cv2.IMREAD_GRAYSCALE) > 0
+    assert mask.any() and not mask.all()
+    assert np.median(image[~mask]) < 40
+
+
+def test_weak_texture_share_sets_how_many_surfaces_are_nearly_uniform():
+    def contrast(weak_share: float) -> np.ndarray:
+        return np.array([make_texture(np.random.default_rng(seed), 64, weak_share=weak_share).std(axis=(0, 1)).mean()
+                         for seed in range(12)])
+
+    weak, strong = contrast(1.0), contrast(0.0)
+    assert np.all(weak < strong)
+
+
+def test_synth_command_rejects_a_share_outside_zero_one(tmp_path):
+    result = CliRunner().invoke(app, ["synth", str(tmp_path), "--weak-textures", "1.5"])
+    assert result.exit_code == 1
+    assert "--weak-textures" in result.output and not any(tmp_path.iterdir())

@@ -19,13 +19,17 @@ def synth(
     views: int = typer.Option(0, "--views", help="Views per scene (0: 20 for --layout mvsnet, 49 for dtu)."),
     image_size: str = typer.Option("512x640", "--image-size", help="Image size HEIGHTxWIDTH."),
     seed: int = typer.Option(0, "--seed", help="Base seed; scene i is drawn from (seed, i) alone."),
-    rig: str = typer.Option("mixed", "--rig", help="Camera rig: dtu (sphere cap), handheld, or mixed."),
+    rig: str = typer.Option("mixed", "--rig",
+                            help="Camera rig: dtu (sphere cap), handheld, ring (long lens around an object "
+                                 "with no table, as on a turntable), or mixed (dtu and handheld, no ring)."),
     layout: str = typer.Option("mvsnet", "--layout",
                                help="mvsnet (images/, cams/, pair.txt, depth_gt/, masks/ per scene) or dtu "
                                     "(the DTU training layout: Cameras/, Rectified/, Depths_raw/)."),
     supersample: int = typer.Option(2, "--supersample", help="Rays per pixel side for anti-aliased colour."),
     lighting_jitter: float = typer.Option(0.15, "--lighting-jitter",
                                           help="Light and exposure change between views (radians / stops)."),
+    weak_textures: float = typer.Option(0.2, "--weak-textures",
+                                        help="Share of surfaces with a weak, almost uniform texture (0-1)."),
     depth_format: str = typer.Option("pfm", "--depth-format",
                                      help="Depth maps (mvsnet layout): pfm, npy (float32) or npy16 (float16, "
                                           "5e-4 relative precision, compresses ten times better)."),
@@ -38,6 +42,7 @@ def synth(
     height, width = parse_size(image_size, "--image-size")
     options = SynthOptions(scenes=scenes, views=views, height=height, width=width, seed=seed, rig=rig,
                            layout=layout, supersample=supersample, lighting_jitter=lighting_jitter,
+                           weak_texture_share=weak_textures,
                            depth_format=depth_format, workers=workers, overwrite=overwrite)
     options.validate()
     started = time.monotonic()

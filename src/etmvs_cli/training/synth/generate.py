@@ -38,11 +38,12 @@ from etmvs_cli.training.synth.pairs import back_project, rank_sources
 from etmvs_cli.training.synth.render import Renderer, draw_lighting, surface_is_foreground
 from etmvs_cli.training.synth.rigs import Camera, dtu_rig, make_rig
 from etmvs_cli.training.synth.scene import add_backdrop, build_scene
+from etmvs_cli.training.synth.textures import TextureStyle
 
 LAYOUTS = ("mvsnet", "dtu")
 #: ``npy16`` stores half floats (relative precision 5e-4, a tenth of the size once compressed).
 DEPTH_FORMATS = ("pfm", "npy", "npy16")
-RIG_CHOICES = ("mixed", "dtu", "handheld")
+RIG_CHOICES = ("mixed", "dtu", "handheld", "ring")
 DTU_LIGHTS = 7
 #: The DTU training loader halves the raw depth and crops 44 rows and 80 columns on each side
 #: (600 x 800 -> 512 x 640); synthetic DTU folders keep the same proportions.
@@ -67,6 +68,7 @@ class SynthOptions:
     supersample: int = 2
     lighting_jitter: float = 0.15
     texture_size: int = 256
+    weak_texture_share: float = 0.2
     depth_format: str = "pfm"
     jpeg_quality: int = 95
     workers: int = 1
@@ -83,10 +85,16 @@ class SynthOptions:
             raise InputError("--scenes, --supersample and --workers must be >= 1 and the image at least 8 x 8")
         if self.views_per_scene < 2:
             raise InputError("--views must be at least 2")
+        if not 0.0 <= self.weak_texture_share <= 1.0:
+            raise InputError(f"--weak-textures must be a share in [0, 1], got {self.weak_texture_share}")
 
     @property
     def views_per_scene(self) -> int:
         return self.views or (49 if self.layout == "dtu" else 20)
+
+    @property
+    def texture_style(self) -> TextureStyle:
+        return TextureStyle(self.texture_size, self.weak_texture_share)
 
 
 @dataclass
@@ -109,6 +117,8 @@ def _draw_kind_and_rig(rng: np.random.Generator, rig: str) -> tuple[str, str]:
         return "object", "dtu"
     if rig == "handheld":
         return ("object" if rng.random() < 0.5 else "room"), "handheld"
+    if rig == "ring":
+        return "turntable", "ring"
     pick = rng.random()
     return ("object", "dtu") if pick < 0.4 else ("object", "handheld") if pick < 0.7 else ("room", "handheld")
 
@@ -155,10 +165,10 @@ def render_mvsnet_scene(out: Path, index: int, options: SynthOptions) -> SceneSu
         return SceneSummary(name, info["views"], info["valid_fraction"], skipped=True)
     rng = scene_rng(options.seed, index)
     kind, rig = _draw_kind_and_rig(rng, options.rig)
-    scene = build_scene(rng, kind, options.texture_size)
+    scene = build_scene(rng, kind, options.texture_style)
     cameras = make_rig(rng, rig, scene.centre, scene.radius, options.views_per_scene, options.height, options.width)
     if kind == "object" and rng.random() < 0.4:
-        add_backdrop(rng, scene, np.stack([c.centre for c in cameras]), options.texture_size)
+        add_backdrop(rng, scene, np.stack([c.centre for c in cameras]), options.texture_style)
     renderer = Renderer(scene, threads=1)
     depths = []
     fallback = (max(1e-3, float(np.linalg.norm(cameras[0].centre - scene.centre) - 2 * scene.radius)),
@@ -237,11 +247,11 @@ def render_dtu_scan(out: Path, index: int, options: SynthOptions) -> SceneSummar
         info = json.loads(marker.read_text())
         return SceneSummary(scan, info["views"], info["valid_fraction"], skipped=True)
     rng = scene_rng(options.seed, index)
-    scene = build_scene(rng, "object", options.texture_size)
+    scene = build_scene(rng, "object", options.texture_style)
     cameras = dtu_shared_rig(options)
     near, far = dtu_depth_bounds(cameras)
     if rng.random() < 0.4:
-        add_backdrop(rng, scene, np.stack([c.centre for c in cameras]), options.texture_size)
+        add_backdrop(rng, scene, np.stack([c.centre for c in cameras]), options.texture_style)
     renderer = Renderer(scene, threads=1)
     lights = [draw_lighting(rng, scene, 0.6) for _ in range(DTU_LIGHTS)]
     valid = []

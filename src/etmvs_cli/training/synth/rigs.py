@@ -3,7 +3,10 @@
 - ``dtu``: cameras on a sphere cap around the scene centre, in rows of equal elevation, all
   looking at the centre without roll, like the robot-arm positions of the DTU data set;
 - ``handheld``: a walk along a smooth path past or around the scene, each frame aimed at a
-  slowly wandering point, with roll, distance and height changing from frame to frame.
+  slowly wandering point, with roll, distance and height changing from frame to frame;
+- ``ring``: a turntable capture, like the Middlebury multi-view rings: a long lens (8-20 degrees
+  across) at one elevation, neighbours 10-25 degrees apart around the object, which fills a
+  narrow depth range.
 
 Cameras follow the MVSNet/OpenCV convention: world-to-camera ``[R | t]``, ``+z`` forward,
 ``+x`` right, ``+y`` down; a pixel's integer coordinates ``(x, y)`` are where its ray passes.
@@ -15,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-RIGS = ("dtu", "handheld")
+RIGS = ("dtu", "handheld", "ring")
 
 
 @dataclass
@@ -129,11 +132,35 @@ def handheld_rig(rng: np.random.Generator, centre: np.ndarray, radius: float, vi
     return cameras
 
 
+def ring_rig(rng: np.random.Generator, centre: np.ndarray, radius: float, views: int, height: int,
+             width: int) -> list[Camera]:
+    """``views`` long-lens cameras on a circle around ``centre``, close enough that a sphere of
+    ``radius`` overfills the frame a little, 10-25 degrees apart (evenly around the whole
+    circle where that many views would go round it more than once)."""
+    fov = rng.uniform(8.0, 20.0)
+    intrinsic = pinhole(height, width, fov, rng)
+    half_fov = np.radians(min(fov, fov * height / width)) / 2.0
+    distance = radius / np.sin(half_fov) * rng.uniform(0.6, 0.9)
+    elevation = np.radians(rng.uniform(10.0, 45.0))
+    step = min(np.radians(rng.uniform(10.0, 25.0)), 2 * np.pi / views)
+    start = rng.uniform(0, 2 * np.pi)
+    cameras = []
+    for index in range(views):
+        azimuth = start + step * index + rng.normal(0, 0.01)
+        tilt = elevation + rng.normal(0, 0.01)
+        eye = centre + distance * np.array([np.cos(tilt) * np.cos(azimuth), np.cos(tilt) * np.sin(azimuth),
+                                            np.sin(tilt)])
+        cameras.append(Camera(intrinsic, look_at(eye, centre + rng.normal(0, radius * 0.02, 3)), height, width))
+    return cameras
+
+
 def make_rig(rng: np.random.Generator, rig: str, centre: np.ndarray, radius: float, views: int, height: int,
              width: int) -> list[Camera]:
-    """Dispatch on ``rig`` (``dtu`` or ``handheld``)."""
+    """Dispatch on ``rig`` (one of :data:`RIGS`)."""
     if rig == "dtu":
         return dtu_rig(rng, centre, radius, views, height, width)
     if rig == "handheld":
         return handheld_rig(rng, centre, radius, views, height, width)
+    if rig == "ring":
+        return ring_rig(rng, centre, radius, views, height, width)
     raise ValueError(f"rig must be one of {RIGS}, got {rig!r}")

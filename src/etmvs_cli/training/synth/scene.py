@@ -5,7 +5,9 @@ Two kinds, matching the two camera rigs of :mod:`etmvs_cli.training.synth.rigs`:
 - ``object``: a cluster of 2-7 shapes (about 150-350 units across) on a table plane, optionally
   with a backdrop wall, seen from a sphere cap as in DTU;
 - ``room``: a floor, one to three distant walls and 5-14 shapes spread over a few metres,
-  walked past by a hand-held camera.
+  walked past by a hand-held camera.;
+- ``turntable``: the object cluster alone, no table, against the dark background, as on a
+  turntable or a stand seen by the ``ring`` rig.
 
 Shapes overlap and hide each other, so views see occlusions and thin structures. Each surface
 carries a texture from :func:`etmvs_cli.training.synth.textures.make_texture`, mapped in 3-D
@@ -19,9 +21,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import open3d as o3d
 
-from etmvs_cli.training.synth.textures import make_texture
+from etmvs_cli.training.synth.textures import TextureStyle, make_texture
 
-SCENE_KINDS = ("object", "room")
+SCENE_KINDS = ("object", "room", "turntable")
 
 
 @dataclass
@@ -124,14 +126,14 @@ def _texture_frame(rng: np.random.Generator, tile: float) -> np.ndarray:
 
 
 def _surface(rng: np.random.Generator, mesh: o3d.geometry.TriangleMesh, smooth: bool, tile: float,
-             foreground: bool, texture_size: int) -> Surface:
+             foreground: bool, texture: TextureStyle) -> Surface:
     mesh.compute_vertex_normals()
     shiny = rng.random() < 0.35
     return Surface(
         vertices=np.asarray(mesh.vertices, dtype=np.float32),
         triangles=np.asarray(mesh.triangles, dtype=np.int32),
         vertex_normals=np.asarray(mesh.vertex_normals, dtype=np.float32) if smooth else None,
-        texture=make_texture(rng, texture_size),
+        texture=make_texture(rng, texture.size, weak_share=texture.weak_share),
         texture_frame=_texture_frame(rng, tile),
         specular=float(rng.uniform(0.1, 0.5)) if shiny else 0.0,
         shininess=float(rng.uniform(8.0, 64.0)),
@@ -179,17 +181,19 @@ def _light(rng: np.random.Generator) -> np.ndarray:
     return np.array([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)])
 
 
-def build_scene(rng: np.random.Generator, kind: str, texture_size: int = 256) -> SynthScene:
+def build_scene(rng: np.random.Generator, kind: str, texture: TextureStyle = TextureStyle()) -> SynthScene:
     """Draw one scene of ``kind`` (``object`` or ``room``) from ``rng``."""
     if kind == "object":
-        return _object_scene(rng, texture_size)
+        return _object_scene(rng, texture)
+    if kind == "turntable":
+        return _object_scene(rng, texture, table=False)
     if kind == "room":
-        return _room_scene(rng, texture_size)
+        return _room_scene(rng, texture)
     raise ValueError(f"scene kind must be one of {SCENE_KINDS}, got {kind!r}")
 
 
-def _object_scene(rng: np.random.Generator, texture_size: int) -> SynthScene:
-    scene = SynthScene(kind="object", light_direction=_light(rng), ambient=float(rng.uniform(0.15, 0.45)),
+def _object_scene(rng: np.random.Generator, texture: TextureStyle, table: bool = True) -> SynthScene:
+    scene = SynthScene(kind="object" if table else "turntable", light_direction=_light(rng), ambient=float(rng.uniform(0.15, 0.45)),
                        background=rng.uniform(0.0, 0.25, 3))
     extent = rng.uniform(150.0, 350.0)
     count = int(rng.integers(2, 8))
@@ -198,37 +202,41 @@ def _object_scene(rng: np.random.Generator, texture_size: int) -> SynthScene:
         xy = rng.normal(0.0, extent * 0.22, 2) if index else rng.normal(0.0, extent * 0.05, 2)
         z = size * rng.uniform(0.2, 0.6) if rng.random() < 0.8 else rng.uniform(0.3, 1.0) * extent * 0.5
         mesh, smooth = _placed_shape(rng, size, np.array([xy[0], xy[1], z]))
-        scene.surfaces.append(_surface(rng, mesh, smooth, rng.uniform(60, 300), True, texture_size))
-    table = _ground(extent * 3.0, 0.0)
-    scene.surfaces.append(_surface(rng, table, False, rng.uniform(100, 400), False, texture_size))
+        scene.surfaces.append(_surface(rng, mesh, smooth, rng.uniform(60, 300), True, texture))
+    if table:
+        ground = _ground(extent * 3.0, 0.0)
+        scene.surfaces.append(_surface(rng, ground, False, rng.uniform(100, 400), False, texture))
+    else:
+        scene.background = scene.background * 0.02  # a dark studio backdrop
     scene.centre = np.array([0.0, 0.0, extent * 0.2])
     scene.radius = extent * 0.6
     return scene
 
 
-def _room_scene(rng: np.random.Generator, texture_size: int) -> SynthScene:
+def _room_scene(rng: np.random.Generator, texture: TextureStyle) -> SynthScene:
     scene = SynthScene(kind="room", light_direction=_light(rng), ambient=float(rng.uniform(0.25, 0.5)),
                        background=rng.uniform(0.3, 0.8, 3))
     extent = rng.uniform(1200.0, 3000.0)
     floor = _ground(extent * 3.5, 0.0)
-    scene.surfaces.append(_surface(rng, floor, False, rng.uniform(200, 800), False, texture_size))
+    scene.surfaces.append(_surface(rng, floor, False, rng.uniform(200, 800), False, texture))
     for _ in range(int(rng.integers(1, 4))):
         azimuth = rng.uniform(0, 2 * np.pi)
         normal = -np.array([np.cos(azimuth), np.sin(azimuth), 0.0])
         wall = _wall(-normal * extent * rng.uniform(2.0, 3.0), normal, extent * 6.0, extent * rng.uniform(0.5, 1.2))
-        scene.surfaces.append(_surface(rng, wall, False, rng.uniform(200, 800), False, texture_size))
+        scene.surfaces.append(_surface(rng, wall, False, rng.uniform(200, 800), False, texture))
     for _ in range(int(rng.integers(5, 15))):
         size = extent * rng.uniform(0.05, 0.25)
         xy = rng.uniform(-0.45, 0.45, 2) * extent
         z = size * rng.uniform(0.2, 0.6) if rng.random() < 0.75 else rng.uniform(0.1, 0.4) * extent
         mesh, smooth = _placed_shape(rng, size, np.array([xy[0], xy[1], z]))
-        scene.surfaces.append(_surface(rng, mesh, smooth, rng.uniform(100, 500), True, texture_size))
+        scene.surfaces.append(_surface(rng, mesh, smooth, rng.uniform(100, 500), True, texture))
     scene.centre = np.array([0.0, 0.0, extent * 0.1])
     scene.radius = extent * 0.35
     return scene
 
 
-def add_backdrop(rng: np.random.Generator, scene: SynthScene, eyes: np.ndarray, texture_size: int = 256) -> None:
+def add_backdrop(rng: np.random.Generator, scene: SynthScene, eyes: np.ndarray,
+                 texture: TextureStyle = TextureStyle()) -> None:
     """Stand a textured wall behind an ``object`` scene, on the far side from the cameras.
 
     ``eyes`` (V, 3) are the camera centres; the wall faces their mean direction from the scene
@@ -242,4 +250,4 @@ def add_backdrop(rng: np.random.Generator, scene: SynthScene, eyes: np.ndarray, 
     extent = scene.radius / 0.6
     base = scene.centre * np.array([1.0, 1.0, 0.0]) - toward * scene.radius * rng.uniform(1.5, 3.0)
     wall = _wall(base, toward, extent * 8, extent * 4)
-    scene.surfaces.append(_surface(rng, wall, False, rng.uniform(100, 400), False, texture_size))
+    scene.surfaces.append(_surface(rng, wall, False, rng.uniform(100, 400), False, texture))

@@ -9,8 +9,19 @@ so one seed gives one texture, bit for bit.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import cv2
 import numpy as np
+
+
+@dataclass(frozen=True)
+class TextureStyle:
+    """How scene textures are drawn: ``size`` pixels per side, and ``weak_share``, the share
+    of surfaces given a weak, almost uniform texture (the hard case for stereo)."""
+
+    size: int = 256
+    weak_share: float = 0.2
 
 
 def pink_noise(rng: np.random.Generator, size: int, exponent: float = 1.0) -> np.ndarray:
@@ -73,14 +84,16 @@ def _draw_stroke(rng: np.random.Generator, canvas: np.ndarray, colour: np.ndarra
                   cv2.LINE_AA)
 
 
-def make_texture(rng: np.random.Generator, size: int = 256, strength: float | None = None) -> np.ndarray:
+def make_texture(rng: np.random.Generator, size: int = 256, strength: float | None = None,
+                 weak_share: float = 0.2) -> np.ndarray:
     """(size, size, 3) float32 albedo in [0.02, 0.98].
 
     ``strength`` in [0, 1] scales the contrast of everything over the base colour (0 gives an
-    almost uniform, weakly textured surface, the hard case for stereo); drawn when ``None``.
+    almost uniform, weakly textured surface, the hard case for stereo); when ``None`` it is
+    drawn in [0.05, 0.3] with probability ``weak_share``, else in [0.3, 1].
     """
     if strength is None:
-        strength = float(rng.choice([rng.uniform(0.05, 0.3), rng.uniform(0.3, 1.0)], p=[0.2, 0.8]))
+        strength = float(rng.choice([rng.uniform(0.05, 0.3), rng.uniform(0.3, 1.0)], p=[weak_share, 1 - weak_share]))
     base = rng.uniform(0.1, 0.9, 3)
     # Colour noise: three 1/f fields mixed by a random matrix, so the channels are correlated as
     # in natural images (mostly luminance, some chroma).
