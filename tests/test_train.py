@@ -7,8 +7,10 @@ import json
 import math
 import os
 import shutil
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import cv2
@@ -273,6 +275,49 @@ def test_resume_repeats_the_uninterrupted_run_exactly(synth_mvsnet, tmp_path):
     assert [r["step"] for r in _records(tmp_path / "split", "start")] == [0, 2]
     with pytest.raises(InputError, match="--resume"):
         train(_config(synth_mvsnet, tmp_path / "split", max_steps=2))
+
+
+def test_an_interrupted_run_saves_and_resumes_as_if_never_stopped(synth_mvsnet, tmp_path):
+    def ctrl_c_at_step_2(info):
+        if info.step == 2:
+            raise KeyboardInterrupt
+
+    straight = train(_config(synth_mvsnet, tmp_path / "straight", max_steps=4, log_every=1))
+    stopped = train(_config(synth_mvsnet, tmp_path / "split", max_steps=4, log_every=1,
+                            val_data=str(synth_mvsnet), val_batches=1), ctrl_c_at_step_2)
+    assert (stopped.stopped, stopped.steps) == ("interrupted", 2)
+    assert _records(tmp_path / "split", "stop") == [{"kind": "stop", "reason": "interrupted", "step": 2}]
+    assert not _records(tmp_path / "split", "val")  # no validation delays the exit
+    assert (tmp_path / "split" / "weights.ckpt").is_file()
+    resumed = resume(tmp_path / "split")
+    assert resumed.steps == straight.steps == 4
+    a = torch.load(tmp_path / "straight" / "last.ckpt", weights_only=True)
+    b = torch.load(tmp_path / "split" / "last.ckpt", weights_only=True)
+    for name, value in a["model"].items():
+        assert torch.equal(value, b["model"][name]), name
+
+
+@pytest.mark.slow
+def test_sigterm_stops_the_train_command_with_a_checkpoint(synth_mvsnet, tmp_path):
+    script = Path(sys.executable).with_name("etmvs")
+    run = tmp_path / "run"
+    command = [str(script), "train", str(synth_mvsnet), "--out", str(run), "--image-size", "64x64", "--views", "3",
+               "--batch-size", "1", "--max-steps", "100000", "--log-every", "1", "--workers", "0", "--device", "cpu"]
+    process = subprocess.Popen(command, env={**os.environ, "OMP_NUM_THREADS": "1"}, stdout=subprocess.PIPE,
+                               stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while not (run / "log.jsonl").is_file() or not _records(run, "train"):
+            assert process.poll() is None and time.monotonic() < deadline, process.stdout.read()
+            time.sleep(0.2)
+        process.send_signal(signal.SIGTERM)
+        output, _ = process.communicate(timeout=120)
+    finally:
+        process.kill()
+    assert process.returncode == 130, output
+    assert "interrupted" in output and "--resume" in output and "Traceback" not in output
+    saved = torch.load(run / "last.ckpt", weights_only=True)
+    assert saved["etmvs"]["step"] == _records(run, "stop")[0]["step"] >= 1
 
 
 def test_fine_tuning_the_authors_checkpoint_lowers_the_loss(synth_mvsnet, fixtures_dir, tmp_path):

@@ -2,12 +2,33 @@
 
 from __future__ import annotations
 
+import contextlib
+import signal
+import threading
+from collections.abc import Iterator
 from pathlib import Path
 
 import typer
 
 from etmvs_cli.cli.app import app
 from etmvs_cli.cli.common import console, fail, parse_float_list, parse_size, progress_bar, reports_errors
+
+
+def _raise_interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt() -> Iterator[None]:
+    """Let a SIGTERM (a scheduler stopping the job) stop training as Ctrl-C does: with a checkpoint."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 @app.command("train")
@@ -61,7 +82,7 @@ def train_command(
         bar.update(task, completed=info.step,
                    description=f"training  loss {info.loss:.3f}  lr {info.lr:.2e}  epoch {info.epoch:.2f}")
 
-    with bar:
+    with bar, _sigterm_as_interrupt():
         if resume_dir is not None:
             overrides = {"epochs": epochs, "max_minutes": max_minutes,
                          "max_steps": max_steps, "device": device, "workers": workers, "amp": amp or None}
@@ -89,3 +110,7 @@ def train_command(
         console.print(f"validation: loss {v.get('loss', float('nan')):.4f}, within 1% "
                       f"{v.get('within_1pct', float('nan')):.3f}, mean relative error {v.get('rel_error', float('nan')):.4f}")
     console.print(f"weights: {result.run_dir / 'weights.ckpt'}")
+    if result.stopped == "interrupted":
+        console.print(f"[yellow]interrupted[/] at step {result.steps}: continue with "
+                      f"etmvs train --resume {result.run_dir}")
+        raise typer.Exit(130)

@@ -6,7 +6,8 @@ One :class:`TrainConfig` describes a run; :func:`train` runs it in a run folder:
   (``"kind": "train"``) and per validation (``"kind": "val"``); ``curves.png``: the curves;
 - ``last.ckpt``: model, optimiser and progress (the authors' ``{"epoch", "model",
   "optimizer"}`` plus our ``"etmvs"`` metadata), rewritten at every epoch end, every
-  ``save_every_minutes`` and at the end; ``--resume`` continues from it;
+  ``save_every_minutes``, at the end and on an interruption (Ctrl-C, or SIGTERM through the
+  CLI; single-process runs); ``--resume`` continues from it;
 - ``model_{epoch:06d}.ckpt``: the weights at the end of each epoch (authors' naming);
 - ``weights.ckpt``: the final weights alone (no optimiser state), the file to ship or to give
   ``etmvs depth --weights``.
@@ -347,6 +348,8 @@ class _Run:
             kwargs = {"optimizer": self.optimizer.state_dict()} if with_optimizer else {}
             last_epoch = max(self.epoch - (0 if self.epoch_step else 1), 0)
             save_checkpoint(path, self.model, epoch=last_epoch, etmvs=self.meta(**extra), **kwargs)
+        if name == "last.ckpt":
+            self.last_save = time.monotonic()
         return path
 
     def log(self, record: dict) -> None:
@@ -440,41 +443,51 @@ class _Run:
         if self.ctx.world > 1:
             dist.barrier()
 
+    def _run_epoch(self, loader: DataLoader, budget: float | None, total_steps: int,
+                   on_progress: Callable[[TrainProgress], None] | None) -> str:
+        """The rest of the current epoch: ``"finished"``, or why it stopped early."""
+        config = self.config
+        for batch in loader:
+            batch = _to_device(batch, self.device)
+            closes = (len(self.window) + 1 >= config.log_every or self.epoch_step + 1 >= self.steps_per_epoch
+                      or (config.max_steps is not None and self.step + 1 >= config.max_steps))
+            self.train_step(batch, with_metrics=closes)
+            out_of_time = budget is not None and self.elapsed() >= budget
+            out_of_steps = config.max_steps is not None and self.step >= config.max_steps
+            if len(self.window) >= config.log_every or out_of_time or out_of_steps:
+                self.close_window()
+                if on_progress and self.ctx.main:
+                    on_progress(TrainProgress(self.step, total_steps, self.epoch_progress(),
+                                              self.last_loss or float("nan"), self.elapsed(),
+                                              self.optimizer.param_groups[0]["lr"]))
+            if config.val_every and self.step % config.val_every == 0:
+                self.close_window()
+                self.run_validation()
+            if out_of_time or out_of_steps:
+                return "time budget" if out_of_time else "max steps"
+            if time.monotonic() - self.last_save > config.save_every_minutes * 60.0:
+                self.close_window()
+                self.save("last.ckpt")
+        return "finished"
+
     def run(self, on_progress: Callable[[TrainProgress], None] | None) -> TrainResult:
         config = self.config
-        self.started = time.monotonic()
+        self.started = self.last_save = time.monotonic()
         budget = config.max_minutes * 60.0 if config.max_minutes else None
         total_steps = config.epochs * self.steps_per_epoch
         if config.max_steps:
             total_steps = min(total_steps, config.max_steps)
         loader = _loader(self.train_set, self.sampler, config, self.device, drop_last=True)
-        last_save = time.monotonic()
         stopped = "finished"
         while self.epoch < config.epochs and stopped == "finished":
             self.sampler.set_epoch(self.epoch, self.epoch_step * config.batch_size)
-            for batch in loader:
-                batch = _to_device(batch, self.device)
-                closes = (len(self.window) + 1 >= config.log_every or self.epoch_step + 1 >= self.steps_per_epoch
-                          or (config.max_steps is not None and self.step + 1 >= config.max_steps))
-                self.train_step(batch, with_metrics=closes)
-                out_of_time = budget is not None and self.elapsed() >= budget
-                out_of_steps = config.max_steps is not None and self.step >= config.max_steps
-                if len(self.window) >= config.log_every or out_of_time or out_of_steps:
-                    self.close_window()
-                    if on_progress and self.ctx.main:
-                        on_progress(TrainProgress(self.step, total_steps, self.epoch_progress(),
-                                                  self.last_loss or float("nan"), self.elapsed(),
-                                                  self.optimizer.param_groups[0]["lr"]))
-                if config.val_every and self.step % config.val_every == 0:
-                    self.close_window()
-                    self.run_validation()
-                if out_of_time or out_of_steps:
-                    stopped = "time budget" if out_of_time else "max steps"
-                    break
-                if time.monotonic() - last_save > config.save_every_minutes * 60.0:
-                    self.close_window()
-                    self.save("last.ckpt")
-                    last_save = time.monotonic()
+            try:
+                stopped = self._run_epoch(loader, budget, total_steps, on_progress)
+            except KeyboardInterrupt:
+                if self.ctx.world > 1:  # the other processes may sit in a collective: no orderly save
+                    raise
+                stopped = "interrupted"
+                self.log({"kind": "stop", "reason": "interrupted", "step": self.step})
             self.close_window()
             if stopped == "finished":
                 self.save(f"model_{self.epoch:06d}.ckpt", with_optimizer=False)
@@ -483,7 +496,7 @@ class _Run:
                 if not config.val_every:
                     self.run_validation()
             self.save("last.ckpt")
-        if stopped != "finished" or config.val_every:
+        if stopped != "interrupted" and (stopped != "finished" or config.val_every):
             self.run_validation()
         self.save("weights.ckpt", with_optimizer=False)
         if self.ctx.main:
