@@ -1,11 +1,11 @@
 """Procedural scenes: textured shapes on a ground plane, in scene units of about a millimetre.
 
-Two kinds, matching the two camera rigs of :mod:`etmvs_cli.training.synth.rigs`:
+Three kinds, matching the camera rigs of :mod:`etmvs_cli.training.synth.rigs`:
 
 - ``object``: a cluster of 2-7 shapes (about 150-350 units across) on a table plane, optionally
   with a backdrop wall, seen from a sphere cap as in DTU;
 - ``room``: a floor, one to three distant walls and 5-14 shapes spread over a few metres,
-  walked past by a hand-held camera.;
+  walked past by a hand-held camera;
 - ``turntable``: the object cluster alone, no table, against the dark background, as on a
   turntable or a stand seen by the ``ring`` rig.
 
@@ -182,7 +182,7 @@ def _light(rng: np.random.Generator) -> np.ndarray:
 
 
 def build_scene(rng: np.random.Generator, kind: str, texture: TextureStyle = TextureStyle()) -> SynthScene:
-    """Draw one scene of ``kind`` (``object`` or ``room``) from ``rng``."""
+    """Draw one scene of ``kind`` (one of :data:`SCENE_KINDS`) from ``rng``."""
     if kind == "object":
         return _object_scene(rng, texture)
     if kind == "turntable":
@@ -193,8 +193,8 @@ def build_scene(rng: np.random.Generator, kind: str, texture: TextureStyle = Tex
 
 
 def _object_scene(rng: np.random.Generator, texture: TextureStyle, table: bool = True) -> SynthScene:
-    scene = SynthScene(kind="object" if table else "turntable", light_direction=_light(rng), ambient=float(rng.uniform(0.15, 0.45)),
-                       background=rng.uniform(0.0, 0.25, 3))
+    scene = SynthScene(kind="object" if table else "turntable", light_direction=_light(rng),
+                       ambient=float(rng.uniform(0.15, 0.45)), background=rng.uniform(0.0, 0.25, 3))
     extent = rng.uniform(150.0, 350.0)
     count = int(rng.integers(2, 8))
     for index in range(count):
