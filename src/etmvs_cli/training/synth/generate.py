@@ -67,8 +67,8 @@ class SynthOptions:
     layout: str = "mvsnet"
     supersample: int = 2
     lighting_jitter: float = 0.15
-    texture_size: int = 256
-    weak_texture_share: float = 0.2
+    texture_size: int = TextureStyle.size
+    weak_texture_share: float = TextureStyle.weak_share
     depth_format: str = "pfm"
     jpeg_quality: int = 95
     workers: int = 1

@@ -70,6 +70,13 @@ def pinhole(height: int, width: int, fov_x_deg: float, rng: np.random.Generator 
     return np.array([[focal, 0.0, cx], [0.0, focal, cy], [0.0, 0.0, 1.0]])
 
 
+def on_sphere(centre: np.ndarray, distance: float, azimuth: float, elevation: float) -> np.ndarray:
+    """(3,) the point ``distance`` from ``centre`` at ``azimuth`` about world ``+z`` and
+    ``elevation`` above the horizontal plane (radians)."""
+    return centre + distance * np.array([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth),
+                                         np.sin(elevation)])
+
+
 def dtu_rig(rng: np.random.Generator, centre: np.ndarray, radius: float, views: int, height: int,
             width: int) -> list[Camera]:
     """``views`` cameras on a sphere cap around ``centre``, framing a sphere of ``radius``."""
@@ -88,8 +95,7 @@ def dtu_rig(rng: np.random.Generator, centre: np.ndarray, radius: float, views: 
         row = min(row, rows - 1)
         azimuth = start + span * (column / max(per_row - 1, 1) - 0.5) + rng.normal(0, 0.01)
         elevation = elevations[row] + rng.normal(0, 0.01)
-        eye = centre + distance * np.array([np.cos(elevation) * np.cos(azimuth),
-                                            np.cos(elevation) * np.sin(azimuth), np.sin(elevation)])
+        eye = on_sphere(centre, distance, azimuth, elevation)
         cameras.append(Camera(intrinsic, look_at(eye, centre + rng.normal(0, radius * 0.02, 3)), height, width))
     return cameras
 
@@ -148,8 +154,7 @@ def ring_rig(rng: np.random.Generator, centre: np.ndarray, radius: float, views:
     for index in range(views):
         azimuth = start + step * index + rng.normal(0, 0.01)
         tilt = elevation + rng.normal(0, 0.01)
-        eye = centre + distance * np.array([np.cos(tilt) * np.cos(azimuth), np.cos(tilt) * np.sin(azimuth),
-                                            np.sin(tilt)])
+        eye = on_sphere(centre, distance, azimuth, tilt)
         cameras.append(Camera(intrinsic, look_at(eye, centre + rng.normal(0, radius * 0.02, 3)), height, width))
     return cameras
 

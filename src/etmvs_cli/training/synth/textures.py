@@ -85,7 +85,7 @@ def _draw_stroke(rng: np.random.Generator, canvas: np.ndarray, colour: np.ndarra
 
 
 def make_texture(rng: np.random.Generator, size: int = 256, strength: float | None = None,
-                 weak_share: float = 0.2) -> np.ndarray:
+                 weak_share: float = TextureStyle.weak_share) -> np.ndarray:
     """(size, size, 3) float32 albedo in [0.02, 0.98].
 
     ``strength`` in [0, 1] scales the contrast of everything over the base colour (0 gives an
