@@ -226,6 +226,12 @@ def test_epoch_sampler_splits_ranks_and_resumes():
 
 
 # --- the trainer ---------------------------------------------------------------------------
+def _etmvs_script() -> Path:
+    script = Path(sys.executable).with_name("etmvs")
+    assert script.is_file(), "the etmvs console script is not installed beside the interpreter"
+    return script
+
+
 def _records(run: Path, kind: str) -> list[dict]:
     return [r for r in map(json.loads, (run / "log.jsonl").read_text().splitlines()) if r["kind"] == kind]
 
@@ -299,7 +305,7 @@ def test_an_interrupted_run_saves_and_resumes_as_if_never_stopped(synth_mvsnet, 
 
 @pytest.mark.slow
 def test_sigterm_stops_the_train_command_with_a_checkpoint(synth_mvsnet, tmp_path):
-    script = Path(sys.executable).with_name("etmvs")
+    script = _etmvs_script()
     run = tmp_path / "run"
     command = [str(script), "train", str(synth_mvsnet), "--out", str(run), "--image-size", "64x64", "--views", "3",
                "--batch-size", "1", "--max-steps", "100000", "--log-every", "1", "--workers", "0", "--device", "cpu"]
@@ -354,8 +360,7 @@ def test_train_command_reports_a_wrong_layout(synth_mvsnet, tmp_path):
 
 @pytest.mark.slow
 def test_two_process_gloo_ddp_run(synth_mvsnet, tmp_path):
-    script = Path(sys.executable).with_name("etmvs")
-    assert script.is_file(), "the etmvs console script is not installed beside the interpreter"
+    script = _etmvs_script()
     run = tmp_path / "ddp"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
