@@ -1,6 +1,6 @@
 """Structure from motion on the Middlebury dino ring against the data set's calibration.
 
-Runs ``etmvs_cli.sfm.run_sfm`` on the photos, aligns the registered cameras to the calibrated
+Runs ``etmvs_cli.poses.sfm.run_sfm`` on the photos, aligns the registered cameras to the calibrated
 ones (Umeyama on the camera centres) and prints, per image, the rotation error in degrees and
 the camera-centre error relative to the scene size (mean distance of the calibrated centres
 from their centroid), then the time of each step. As a baseline, in the same process, it runs
@@ -26,9 +26,12 @@ from pathlib import Path
 import numpy as np
 
 from etmvs_cli.geometry.alignment import pose_errors
-from etmvs_cli.io.colmap import read_colmap_model
+from etmvs_cli.poses.colmap import read_colmap_model
 from etmvs_cli.io.middlebury import read_par
-from etmvs_cli.sfm import SfmOptions, colmap_logging, run_sfm, scan_images
+from etmvs_cli.poses.colmap import colmap_logging
+from etmvs_cli.poses.images import scan_images
+from etmvs_cli.poses.options import SfmOptions
+from etmvs_cli.poses.sfm import run_sfm
 
 DEFAULT_IMAGES = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "middlebury_dino"
 

@@ -10,16 +10,13 @@ import pytest
 
 from etmvs_cli.errors import InputError, ReconstructionError
 from etmvs_cli.geometry.alignment import pose_errors
-from etmvs_cli.io.colmap import read_colmap_model
 from etmvs_cli.io.middlebury import read_par
-from etmvs_cli.sfm import (
-    SfmOptions,
-    choose_matcher,
-    looks_like_video,
-    merge_into,
-    run_sfm,
-    scan_images,
-)
+from etmvs_cli.poses.colmap import read_colmap_model
+from etmvs_cli.poses.images import scan_images
+from etmvs_cli.poses.mapping import merge_into
+from etmvs_cli.poses.options import SfmOptions
+from etmvs_cli.poses.pairs import choose_matcher, looks_like_video
+from etmvs_cli.poses.sfm import run_sfm
 
 #: Six neighbouring views of the dino ring (about 23 degrees apart).
 SUBSET = [f"dinoSR{i:04d}.png" for i in range(7, 13)]

@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 
 from etmvs_cli.errors import EmptyResultError, InputError
-from etmvs_cli.io.colmap import read_colmap_model, reconstruction_to_sparse_model
 from etmvs_cli.io.middlebury import read_par
 from etmvs_cli.io.mvsnet import read_cam, read_pair
-from etmvs_cli.known_poses import detect_format, import_cams, import_colmap
+from etmvs_cli.poses.colmap import read_colmap_model, reconstruction_to_sparse_model
+from etmvs_cli.poses.known import detect_format, import_cams, import_colmap
+from etmvs_cli.poses.model import SparseModel
+from etmvs_cli.poses.scene_writer import SceneOptions
 from etmvs_cli.reconstruct import import_into_workspace
-from etmvs_cli.scene_writer import SceneOptions
-from etmvs_cli.sparse_model import SparseModel
 
 #: The data set README's tight bounding box of the dino.
 DINO_BOX = (-0.061897, -0.018874, -0.057845, 0.010897, 0.068227, 0.015495)

@@ -5,7 +5,7 @@ Stages, in order: ``poses`` (structure from motion, or poses imported by ``etmvs
 maps), ``fusion`` (one coloured point cloud) and ``mesh`` (Poisson surface). Workspace layout::
 
     WS/summary.json          what was found and made, seconds per stage, the state of each stage
-    WS/sfm/                  the structure-from-motion run (see :mod:`etmvs_cli.sfm`)
+    WS/sfm/                  the structure-from-motion run (see :mod:`etmvs_cli.poses.sfm`)
     WS/poses.npz             the posed images every later stage starts from
     WS/scene/                images/, cams/, pair.txt, views.json (MVSNet layout)
     WS/depth/                depth_est/, confidence/, cams/, images/, preview/, pair.txt
@@ -30,8 +30,8 @@ from pathlib import Path
 
 from etmvs_cli.errors import InputError
 from etmvs_cli.io.atomic import write_text_atomic
-from etmvs_cli.scene_writer import SceneOptions
-from etmvs_cli.sfm import SfmOptions
+from etmvs_cli.poses.scene_writer import SceneOptions
+from etmvs_cli.poses.options import SfmOptions
 
 STAGES = ("poses", "views", "depth", "fusion", "mesh")
 SUMMARY_VERSION = 1
@@ -220,8 +220,9 @@ def _stage_settings(run: _Run, stage: str) -> dict:
 
 
 def _run_poses(run: _Run) -> dict:
-    from etmvs_cli.io.colmap import read_colmap_model
-    from etmvs_cli.sfm import run_sfm, scan_images
+    from etmvs_cli.poses.colmap import read_colmap_model
+    from etmvs_cli.poses.images import scan_images
+    from etmvs_cli.poses.sfm import run_sfm
 
     if run.images_dir is None:
         raise InputError("structure from motion needs the folder of photos")
@@ -249,8 +250,8 @@ def _run_poses(run: _Run) -> dict:
 
 
 def _run_views(run: _Run) -> dict:
-    from etmvs_cli.scene_writer import write_scene
-    from etmvs_cli.sparse_model import SparseModel
+    from etmvs_cli.poses.scene_writer import write_scene
+    from etmvs_cli.poses.model import SparseModel
 
     model = SparseModel.load(run.ws.poses_path)
     run.progress.begin("views", model.num_views)
@@ -445,7 +446,7 @@ def _validate_before_running(run: _Run, stages: list[str], from_stage: str | Non
     if from_stage == "poses" or not stage_is_done(run.ws, run.summary, "poses"):
         if run.images_dir is None:
             raise InputError("no poses in this workspace yet: give the folder of photos")
-        from etmvs_cli.sfm import scan_images
+        from etmvs_cli.poses.images import scan_images
 
         run.folder = scan_images(run.images_dir)
         run.options.sfm.validate()
@@ -523,7 +524,7 @@ def import_into_workspace(
     progress: Progress | None = None,
 ) -> dict:
     """Known poses into a workspace (``poses`` and ``views`` done), ready for the depth stage."""
-    from etmvs_cli.known_poses import detect_format, import_poses
+    from etmvs_cli.poses.known import detect_format, import_poses
 
     progress = progress or Progress()
     scene_options = scene_options or SceneOptions()

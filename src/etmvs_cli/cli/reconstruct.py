@@ -81,7 +81,7 @@ def print_summary(summary: dict, workspace: Path) -> None:
 
 def sfm_options(max_image_size, max_features, matcher, camera_model, camera_mode, intrinsics, seed, threads,
                 verbose):
-    from etmvs_cli.sfm import SfmOptions
+    from etmvs_cli.poses.options import SfmOptions
 
     return SfmOptions(max_image_size=max_image_size, max_features=max_features, matcher=matcher,
                       camera_model=camera_model, camera_mode=camera_mode,
@@ -90,7 +90,7 @@ def sfm_options(max_image_size, max_features, matcher, camera_model, camera_mode
 
 
 def scene_options(num_sources, depth_range, bbox):
-    from etmvs_cli.scene_writer import SceneOptions
+    from etmvs_cli.poses.scene_writer import SceneOptions
 
     return SceneOptions(num_sources=num_sources,
                         depth_range=parse_numbers(depth_range, "--depth-range", "MIN,MAX"),

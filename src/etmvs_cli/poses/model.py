@@ -1,7 +1,7 @@
 """Posed images and (optionally) sparse points: what every pose source hands to view selection.
 
 Structure from motion, an imported COLMAP model, a Middlebury ``*_par.txt`` file and an MVSNet
-``cams/`` folder all become a :class:`SparseModel`; :mod:`etmvs_cli.scene_writer` turns one into
+``cams/`` folder all become a :class:`SparseModel`; :mod:`etmvs_cli.poses.scene_writer` turns one into
 an MVSNet-layout scene.
 """
 

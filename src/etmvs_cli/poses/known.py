@@ -9,11 +9,11 @@ import cv2
 import numpy as np
 
 from etmvs_cli.errors import InputError
-from etmvs_cli.io.colmap import PINHOLE_MODELS, camera_models, is_colmap_model, load_reconstruction
-from etmvs_cli.io.colmap import reconstruction_to_sparse_model
+from etmvs_cli.poses.colmap import PINHOLE_MODELS, camera_models, is_colmap_model, load_reconstruction
+from etmvs_cli.poses.colmap import reconstruction_to_sparse_model
 from etmvs_cli.io.middlebury import read_par
 from etmvs_cli.io.mvsnet import read_cam
-from etmvs_cli.sparse_model import SparseModel
+from etmvs_cli.poses.model import SparseModel
 
 FORMATS = ("auto", "colmap", "middlebury", "cams")
 NUM_PLANES = 192
@@ -52,8 +52,9 @@ def image_size(path: Path) -> tuple[int, int]:
 def import_colmap(model_path: str | Path, image_dir: str | Path, work_dir: str | Path) -> SparseModel:
     """A COLMAP model (text or binary) and its images. Models with lens distortion are first
     undistorted by pycolmap into ``work_dir/undistorted``."""
-    from etmvs_cli.sfm import colmap_logging, undistort
-    from etmvs_cli.io.colmap import find_colmap_model
+    from etmvs_cli.poses.colmap import colmap_logging
+    from etmvs_cli.poses.sfm import undistort
+    from etmvs_cli.poses.colmap import find_colmap_model
 
     image_dir = Path(image_dir)
     if not image_dir.is_dir():

@@ -31,7 +31,7 @@ from etmvs_cli.geometry.view_selection import (
 )
 from etmvs_cli.io.atomic import atomic_path, write_text_atomic
 from etmvs_cli.io.mvsnet import CamFile, PairEntry, write_cam, write_pair
-from etmvs_cli.sparse_model import SparseModel
+from etmvs_cli.poses.model import SparseModel
 
 NUM_PLANES = 192
 #: A view whose own points are fewer than this takes its depth range from every point in its frustum.

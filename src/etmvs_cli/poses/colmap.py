@@ -1,17 +1,34 @@
-"""COLMAP sparse models (text or binary, read through pycolmap) as :class:`SparseModel`."""
+"""COLMAP through pycolmap: its log level, and sparse models (text or binary) read as :class:`SparseModel`."""
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 
 from etmvs_cli.errors import InputError
-from etmvs_cli.sparse_model import SparseModel
+from etmvs_cli.poses.model import SparseModel
 
 #: Camera models whose images need no undistortion.
 PINHOLE_MODELS = ("SIMPLE_PINHOLE", "PINHOLE")
 _MODEL_FILES = ("cameras", "images", "points3D")
+
+
+@contextlib.contextmanager
+def colmap_logging(verbose: bool) -> Iterator[None]:
+    """Silence COLMAP's INFO/WARNING log lines inside the block unless ``verbose``."""
+    import pycolmap
+
+    previous = pycolmap.logging.minloglevel
+    if not verbose:
+        pycolmap.logging.minloglevel = 2
+    try:
+        yield
+    finally:
+        pycolmap.logging.minloglevel = previous
+
 
 
 def is_colmap_model(path: str | Path) -> bool:

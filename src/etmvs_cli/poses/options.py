@@ -1,0 +1,70 @@
+"""What structure from motion takes: :class:`SfmOptions` and the choices its fields allow."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from etmvs_cli.errors import InputError
+
+MATCHERS = ("auto", "exhaustive", "sequential")
+CAMERA_MODES = ("auto", "single", "per-image")
+#: Camera models offered for structure from motion (COLMAP names).
+CAMERA_MODELS = ("auto", "SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
+#: The two camera models ``auto`` maps with (the better result is kept).
+AUTO_FIRST_MODEL, AUTO_SECOND_MODEL = "SIMPLE_RADIAL", "SIMPLE_PINHOLE"
+KNOWN_INTRINSICS_MODEL = "PINHOLE"  # fx, fy, cx, cy
+
+
+@dataclass
+class SfmOptions:
+    """What ``etmvs sfm`` and the poses stage of ``etmvs reconstruct`` take.
+
+    ``max_image_size``: longest side the features are extracted at. ``max_features``: per
+    image. ``matcher``: ``exhaustive`` (every pair), ``sequential`` (each image with its
+    ``sequential_overlap`` successors in name order, for video frames) or ``auto``
+    (exhaustive up to ``exhaustive_limit`` images, sequential beyond when the names are
+    numbered frames). ``camera_model``: COLMAP camera model to estimate, or ``auto``: mapped
+    both as ``SIMPLE_RADIAL`` and as ``SIMPLE_PINHOLE``, keeping the better model
+    (:func:`map_images`). ``camera_mode``:
+    ``single`` (one camera shared by all images), ``per-image``, or ``auto`` (shared when all
+    images have the same size). ``intrinsics``: ``(fx, fy, cx, cy)`` in pixels of the photos, for
+    a calibrated camera: one ``PINHOLE`` camera for all images, kept fixed by bundle adjustment
+    (only poses and points are estimated). ``merge_models``: join partial models that share at
+    least two images into the largest. ``seed``: for RANSAC and the mapper. ``num_threads``:
+    -1 = all.
+    """
+
+    max_image_size: int = 1600
+    max_features: int = 8192
+    matcher: str = "auto"
+    exhaustive_limit: int = 100
+    sequential_overlap: int = 10
+    camera_model: str = "auto"
+    camera_mode: str = "auto"
+    intrinsics: tuple[float, float, float, float] | None = None
+    merge_models: bool = True
+    seed: int = 0
+    num_threads: int = -1
+    verbose: bool = False
+
+    def validate(self) -> None:
+        if self.max_image_size < 100:
+            raise InputError(f"--max-image-size must be at least 100 pixels, got {self.max_image_size}")
+        if self.max_features < 100:
+            raise InputError(f"--max-features must be at least 100, got {self.max_features}")
+        if self.matcher not in MATCHERS:
+            raise InputError(f"--matcher must be one of {', '.join(MATCHERS)}, got {self.matcher!r}")
+        if self.camera_mode not in CAMERA_MODES:
+            raise InputError(f"--camera-mode must be one of {', '.join(CAMERA_MODES)}, got {self.camera_mode!r}")
+        if self.camera_model not in CAMERA_MODELS:
+            raise InputError(f"--camera-model must be one of {', '.join(CAMERA_MODELS)}, got {self.camera_model!r}")
+        if self.intrinsics is not None:
+            if len(self.intrinsics) != 4 or not all(math.isfinite(v) and v > 0 for v in self.intrinsics):
+                raise InputError(f"--intrinsics must be four positive numbers fx,fy,cx,cy, got {self.intrinsics}")
+            if self.camera_model != "auto" or self.camera_mode == "per-image":
+                raise InputError("--intrinsics sets one shared PINHOLE camera; drop --camera-model / --camera-mode")
+        if self.sequential_overlap < 1:
+            raise InputError(f"sequential overlap must be at least 1, got {self.sequential_overlap}")
+
+

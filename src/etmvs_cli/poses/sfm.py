@@ -1,0 +1,168 @@
+"""Camera poses from a folder of photos with pycolmap: SIFT, matching, incremental mapping,
+merging of partial models, undistortion to pinhole cameras.
+
+Output layout under ``SFM_DIR``::
+
+    database.db              features and verified matches (COLMAP database)
+    models/<k>/              every model the incremental mapper produced
+    sparse/                  the model kept: the largest, with the partial models merged in
+    undistorted/images/      the registered images, undistorted to pinhole cameras
+    undistorted/sparse/      the kept model with those pinhole cameras (COLMAP binary)
+"""
+
+from __future__ import annotations
+
+import contextlib
+import shutil
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from etmvs_cli.errors import ReconstructionError
+from etmvs_cli.poses.colmap import colmap_logging
+from etmvs_cli.poses.features import extract_features, match
+from etmvs_cli.poses.images import MIN_IMAGES, ImageFolder, scan_images
+from etmvs_cli.poses.mapping import map_images, merge_models
+from etmvs_cli.poses.options import SfmOptions
+from etmvs_cli.poses.pairs import choose_matcher
+
+
+@dataclass
+class SfmResult:
+    """What :func:`run_sfm` produced.
+
+    ``images``: the readable input images; ``registered``/``left_out``: names; ``points``: sparse
+    points of the kept model; ``models``: how many models the mapper made and ``merged`` how
+    many of them were joined into the kept one; ``matcher`` and ``camera_model`` used;
+    ``focal_lengths`` of the kept model's cameras; ``model_dir``/``image_dir``: the undistorted
+    pinhole model and images; ``seconds``: per step.
+    """
+
+    images: list[str]
+    registered: list[str]
+    left_out: list[str]
+    points: int
+    models: int
+    merged: int
+    matcher: str
+    camera_model: str
+    focal_lengths: list[float]
+    model_dir: Path
+    image_dir: Path
+    unreadable: list[str] = field(default_factory=list)
+    seconds: dict[str, float] = field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        return {
+            "images": len(self.images),
+            "registered": len(self.registered),
+            "left_out": self.left_out,
+            "unreadable": self.unreadable,
+            "sparse_points": self.points,
+            "models": self.models,
+            "merged": self.merged,
+            "matcher": self.matcher,
+            "camera_model": self.camera_model,
+            "focal_lengths": [round(f, 3) for f in self.focal_lengths],
+            "seconds": {k: round(v, 3) for k, v in self.seconds.items()},
+        }
+
+
+def undistort(model_dir: Path, image_dir: Path, out_dir: Path, num_threads: int = -1) -> None:
+    """pycolmap's undistortion of a model and its images to pinhole cameras in ``out_dir``
+    (``images/``, ``sparse/``)."""
+    import pycolmap
+
+    if out_dir.exists():
+        shutil.rmtree(out_dir)
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    pycolmap.undistort_images(out_dir, model_dir, image_dir, num_threads=num_threads)
+
+
+@contextlib.contextmanager
+def _pycolmap_errors(seconds: dict[str, float]) -> Iterator[None]:
+    """Turn an error raised inside pycolmap into a :class:`ReconstructionError` naming the step."""
+    try:
+        yield
+    except (ValueError, RuntimeError) as exc:
+        step = next(reversed(seconds), "start")
+        first_line = (str(exc).strip().splitlines() or [exc.__class__.__name__])[0]
+        raise ReconstructionError(f"structure from motion failed during {step}: {first_line}") from exc
+
+
+def run_sfm(
+    image_dir: str | Path,
+    sfm_dir: str | Path,
+    options: SfmOptions | None = None,
+    on_step: Callable[[str], None] | None = None,
+    folder: ImageFolder | None = None,
+) -> SfmResult:
+    """Poses for the photos of ``image_dir``, written under ``sfm_dir`` (see the module doc).
+
+    ``on_step(name)`` is called as each step begins (``features``, ``matching``, ``mapping``,
+    ``merging``, ``undistortion``). Raises :class:`InputError` for unusable input and
+    :class:`ReconstructionError` when fewer than 3 images register.
+    """
+    options = options or SfmOptions()
+    options.validate()
+    folder = folder or scan_images(image_dir)
+    sfm_dir = Path(sfm_dir)
+    database = sfm_dir / "database.db"
+    matcher = choose_matcher(options, folder.names)
+    seconds: dict[str, float] = {}
+
+    def step(name: str) -> None:
+        if on_step is not None:
+            on_step(name)
+        seconds[name] = time.perf_counter()
+
+    def done(name: str) -> None:
+        seconds[name] = time.perf_counter() - seconds[name]
+
+    with colmap_logging(options.verbose), _pycolmap_errors(seconds):
+        step("features")
+        extract_features(folder, database, options)
+        done("features")
+        step("matching")
+        match(database, options, matcher)
+        done("matching")
+        step("mapping")
+        models, camera_model = map_images(database, folder, sfm_dir, options)
+        done("mapping")
+        if not models or models[0].num_reg_images() < MIN_IMAGES:
+            best = models[0].num_reg_images() if models else 0
+            raise ReconstructionError(
+                f"structure from motion registered {best} of {len(folder.names)} images: the photos do not "
+                "overlap enough or show too little texture; take more photos, each overlapping its "
+                "neighbours by about two thirds, or try a larger --max-image-size"
+            )
+        step("merging")
+        kept, joined = models[0], 0
+        if options.merge_models and len(models) > 1:
+            kept, joined = merge_models(models, database, folder.root, sfm_dir / "merged", options)
+        sparse = sfm_dir / "sparse"
+        if sparse.exists():
+            shutil.rmtree(sparse)
+        sparse.mkdir(parents=True)
+        kept.write(sparse)
+        done("merging")
+        step("undistortion")
+        undistort(sparse, folder.root, sfm_dir / "undistorted", options.num_threads)
+        done("undistortion")
+    registered = sorted(kept.images[i].name for i in kept.reg_image_ids())
+    return SfmResult(
+        images=folder.names,
+        registered=registered,
+        left_out=sorted(set(folder.names) - set(registered)),
+        points=int(kept.num_points3D()),
+        models=len(models),
+        merged=joined,
+        matcher=matcher,
+        camera_model=camera_model,
+        focal_lengths=[float(c.mean_focal_length()) for c in kept.cameras.values()],
+        model_dir=sfm_dir / "undistorted" / "sparse",
+        image_dir=sfm_dir / "undistorted" / "images",
+        unreadable=folder.unreadable,
+        seconds=seconds,
+    )
