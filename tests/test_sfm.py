@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import shutil
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -68,8 +69,9 @@ def test_matcher_choice():
     assert not looks_like_video(["a.jpg", "b.jpg", "c.jpg"])
     assert not looks_like_video([f"{p}_{i}.jpg" for i, p in enumerate("abc")])
     assert choose_matcher(SfmOptions(), frames) == "sequential"
-    assert choose_matcher(SfmOptions(), frames[:100]) == "exhaustive"
-    assert choose_matcher(SfmOptions(), photos) == "exhaustive"
+    assert choose_matcher(SfmOptions(), frames[:61]) == "exhaustive"
+    assert choose_matcher(SfmOptions(), photos) == "retrieval"
+    assert choose_matcher(SfmOptions(), photos[:61]) == "exhaustive"
     assert choose_matcher(SfmOptions(matcher="sequential"), frames[:10]) == "sequential"
     with pytest.raises(InputError):
         SfmOptions(matcher="vocab").validate()
@@ -105,6 +107,29 @@ def test_sfm_registers_the_dino_subset_close_to_the_calibration(dino_sfm, dino_d
     assert errors.center_error.max() < 0.03
     # the focal length self-calibrates to within 5% of the calibrated 3310-3325 px
     assert abs(result.focal_lengths[0] - 3318) / 3318 < 0.05
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("mapper", ["incremental", "global"])
+def test_both_mappers_register_the_example_close_to_the_calibration(dino_dir, tmp_path, mapper):
+    """The eight photos of examples/dino with either mapper: all registered, poses near the truth,
+    and the summary says what was matched."""
+    example = Path(__file__).resolve().parents[1] / "examples" / "dino"
+    options = SfmOptions(max_image_size=640, num_threads=1, mapper=mapper, camera_model="SIMPLE_PINHOLE")
+    result = run_sfm(example, tmp_path / "sfm", options)
+    names = sorted(p.name for p in example.glob("*.png"))
+    assert result.registered == names and result.mapper == mapper
+    summary = result.to_json()
+    assert summary["candidate_pairs"] == 28 and 7 <= summary["matched_pairs"] <= 28
+    assert {"features", "matching", "mapping", "undistortion"} <= set(summary["seconds"])
+    model = read_colmap_model(result.model_dir, result.image_dir)
+    truth = {c.name: c for c in read_par(dino_dir / "dinoSR_par.txt")}
+    errors = pose_errors(
+        model.names, model.extrinsics[:, :3, :3], model.extrinsics[:, :3, 3],
+        np.array([truth[n].R for n in model.names]), np.array([truth[n].t for n in model.names]),
+    )
+    assert errors.rotation_deg.max() < 3.0
+    assert errors.center_error.max() < 0.05
 
 
 @pytest.mark.slow

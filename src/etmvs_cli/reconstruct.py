@@ -222,12 +222,12 @@ def _stage_settings(run: _Run, stage: str) -> dict:
 def _run_poses(run: _Run) -> dict:
     from etmvs_cli.poses.colmap import read_colmap_model
     from etmvs_cli.poses.images import scan_images
-    from etmvs_cli.poses.sfm import run_sfm
+    from etmvs_cli.poses.sfm import SFM_STEPS, run_sfm
 
     if run.images_dir is None:
         raise InputError("structure from motion needs the folder of photos")
     folder = run.folder or scan_images(run.images_dir)
-    steps = ["features", "matching", "mapping", "merging", "undistortion"]
+    steps = list(SFM_STEPS)
     run.progress.begin("poses", len(steps))
     if folder.unreadable:
         run.progress.note(f"poses: skipping {len(folder.unreadable)} unreadable image(s): "

@@ -80,13 +80,14 @@ def print_summary(summary: dict, workspace: Path) -> None:
 
 
 def sfm_options(max_image_size, max_features, matcher, camera_model, camera_mode, intrinsics, seed, threads,
-                verbose):
+                verbose, mapper="auto", neighbours=30, guided="auto"):
     from etmvs_cli.poses.options import SfmOptions
 
     return SfmOptions(max_image_size=max_image_size, max_features=max_features, matcher=matcher,
                       camera_model=camera_model, camera_mode=camera_mode,
                       intrinsics=parse_numbers(intrinsics, "--intrinsics", "fx,fy,cx,cy"),
-                      seed=seed, num_threads=threads, verbose=verbose)
+                      seed=seed, num_threads=threads, verbose=verbose, mapper=mapper,
+                      retrieval_neighbours=neighbours, guided=guided)
 
 
 def scene_options(num_sources, depth_range, bbox):
@@ -102,7 +103,10 @@ IMAGES_ARG = typer.Argument(..., help="Folder of photos of one object or scene (
 WORKSPACE_OPT = typer.Option(..., "--workspace", help="Workspace folder for every output; a second run resumes in it.")
 MAX_IMAGE_SIZE_OPT = typer.Option(1600, "--max-image-size", help="Longest image side for feature extraction (pixels).")
 MAX_FEATURES_OPT = typer.Option(8192, "--max-features", help="SIFT features per image at most.")
-MATCHER_OPT = typer.Option("auto", "--matcher", help="auto (exhaustive up to 100 images, sequential beyond for numbered video frames), exhaustive or sequential.")
+MATCHER_OPT = typer.Option("auto", "--matcher", help="Which image pairs are matched: auto (exhaustive up to 2 x NEIGHBOURS + 1 images; beyond, sequential for numbered video frames, else retrieval), exhaustive (every pair), sequential (each frame with its 10 successors) or retrieval (each image with its NEIGHBOURS most similar, by a descriptor built from the set's own features).")
+NEIGHBOURS_OPT = typer.Option(30, "--neighbours", help="Images each image is matched with by --matcher retrieval (pairs grow like NEIGHBOURS x images).")
+MAPPER_OPT = typer.Option("auto", "--mapper", help="auto (incremental below 200 images, global from 200), incremental (COLMAP) or global (GLOMAP-style: rotation averaging and global positioning, faster on large sets).")
+GUIDED_OPT = typer.Option("auto", "--guided", help="Guided matching: auto (a second, guided pass over the pairs of the images the first model leaves out), never, or always (every pair; slow on large photos).")
 CAMERA_MODEL_OPT = typer.Option("auto", "--camera-model", help="auto (maps with SIMPLE_RADIAL and with SIMPLE_PINHOLE cameras, keeps the model that registers and explains more), or one COLMAP model: SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL, OPENCV.")
 INTRINSICS_OPT = typer.Option(None, "--intrinsics", help="fx,fy,cx,cy of a calibrated camera, in pixels of the photos (all one size): one PINHOLE camera, kept fixed; only poses and points are estimated.")
 CAMERA_MODE_OPT = typer.Option("auto", "--camera-mode", help="auto (one shared camera when all images have the same size), single or per-image.")
@@ -132,6 +136,9 @@ def reconstruct(
     max_image_size: int = MAX_IMAGE_SIZE_OPT,
     max_features: int = MAX_FEATURES_OPT,
     matcher: str = MATCHER_OPT,
+    neighbours: int = NEIGHBOURS_OPT,
+    guided: str = GUIDED_OPT,
+    mapper: str = MAPPER_OPT,
     camera_model: str = CAMERA_MODEL_OPT,
     camera_mode: str = CAMERA_MODE_OPT,
     intrinsics: str = INTRINSICS_OPT,
@@ -156,7 +163,7 @@ def reconstruct(
 
     options = PipelineOptions(
         sfm=sfm_options(max_image_size, max_features, matcher, camera_model, camera_mode, intrinsics, seed, threads,
-                        verbose),
+                        verbose, mapper=mapper, neighbours=neighbours, guided=guided),
         scene=scene_options(num_sources, depth_range, bbox),
         depth=DepthStageOptions(weights=weights, device=device, num_views=num_views, max_width=max_width,
                                 max_height=max_height),

@@ -15,9 +15,12 @@ from etmvs_cli.cli.reconstruct import (
     DEPTH_RANGE_OPT,
     IMAGES_ARG,
     INTRINSICS_OPT,
+    GUIDED_OPT,
+    MAPPER_OPT,
     MATCHER_OPT,
     MAX_FEATURES_OPT,
     MAX_IMAGE_SIZE_OPT,
+    NEIGHBOURS_OPT,
     NUM_SOURCES_OPT,
     SEED_OPT,
     THREADS_OPT,
@@ -39,6 +42,9 @@ def sfm(
     max_image_size: int = MAX_IMAGE_SIZE_OPT,
     max_features: int = MAX_FEATURES_OPT,
     matcher: str = MATCHER_OPT,
+    neighbours: int = NEIGHBOURS_OPT,
+    guided: str = GUIDED_OPT,
+    mapper: str = MAPPER_OPT,
     camera_model: str = CAMERA_MODEL_OPT,
     camera_mode: str = CAMERA_MODE_OPT,
     intrinsics: str = INTRINSICS_OPT,
@@ -60,7 +66,7 @@ def sfm(
         raise InputError(f"--from must be poses or views here, got {from_stage!r}")
     options = PipelineOptions(
         sfm=sfm_options(max_image_size, max_features, matcher, camera_model, camera_mode, intrinsics, seed, threads,
-                        verbose),
+                        verbose, mapper=mapper, neighbours=neighbours, guided=guided),
         scene=scene_options(num_sources, depth_range, bbox),
     )
     with progress_bar() as bars:

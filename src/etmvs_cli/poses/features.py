@@ -1,12 +1,15 @@
-"""SIFT extraction and matching of a photo folder into a COLMAP database (pycolmap)."""
+"""SIFT extraction and matching of chosen image pairs into a COLMAP database (pycolmap)."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
 from etmvs_cli.errors import InputError
 from etmvs_cli.poses.images import ImageFolder
 from etmvs_cli.poses.options import AUTO_FIRST_MODEL, KNOWN_INTRINSICS_MODEL, SfmOptions
+from etmvs_cli.poses.pairs import Pair
 
 
 def _extraction_options(options: SfmOptions):
@@ -27,7 +30,6 @@ def _matching_options(options: SfmOptions):
 
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = options.num_threads
-    matching.guided_matching = True
     verification = pycolmap.TwoViewGeometryOptions()
     verification.ransac.random_seed = options.seed
     return matching, verification
@@ -84,15 +86,63 @@ def extract_features(folder: ImageFolder, database: Path, options: SfmOptions) -
     )
 
 
-def match(database: Path, options: SfmOptions, matcher: str) -> None:
+def image_ids(database: Path) -> dict[str, int]:
+    """Image name -> COLMAP image id in ``database``."""
     import pycolmap
 
+    db = pycolmap.Database.open(database)
+    try:
+        return {image.name: image.image_id for image in db.read_all_images()}
+    finally:
+        db.close()
+
+
+def read_descriptors(database: Path, names: list[str]) -> list[np.ndarray]:
+    """The SIFT descriptors (N_i, 128) uint8 of each image of ``names``, in that order."""
+    import pycolmap
+
+    ids = image_ids(database)
+    db = pycolmap.Database.open(database)
+    try:
+        return [np.asarray(db.read_descriptors(ids[name]).data, dtype=np.uint8).reshape(-1, 128) for name in names]
+    finally:
+        db.close()
+
+
+def match_pairs(database: Path, names: list[str], pairs: list[Pair], options: SfmOptions, guided: bool,
+                pair_file: Path) -> None:
+    """Match and verify the image pairs ``pairs`` (indices into ``names``), replacing what the
+    database holds for them. ``guided``: verification matches a second time, guided by each
+    pair's two-view geometry (finds more matches, costs ~40x the time of a pair on large photos)."""
+    import pycolmap
+
+    ids = image_ids(database)
+    db = pycolmap.Database.open(database)
+    try:
+        for i, j in pairs:
+            first, second = ids[names[i]], ids[names[j]]
+            if db.exists_matches(first, second):
+                db.delete_matches(first, second)
+            if db.exists_two_view_geometry(first, second):
+                db.delete_two_view_geometry(first, second)
+    finally:
+        db.close()
+    pair_file.write_text("".join(f"{names[i]} {names[j]}\n" for i, j in pairs))
     matching, verification = _matching_options(options)
-    if matcher == "sequential":
-        pairing = pycolmap.SequentialPairingOptions()
-        pairing.overlap = options.sequential_overlap
-        pycolmap.match_sequential(database, matching_options=matching, pairing_options=pairing,
-                                  verification_options=verification, device=pycolmap.Device.cpu)
-    else:
-        pycolmap.match_exhaustive(database, matching_options=matching, verification_options=verification,
-                                  device=pycolmap.Device.cpu)
+    matching.guided_matching = guided
+    pairing = pycolmap.ImportedPairingOptions()
+    pairing.match_list_path = pair_file
+    pycolmap.match_image_pairs(database, matching_options=matching, pairing_options=pairing,
+                               verification_options=verification, device=pycolmap.Device.cpu)
+
+
+def verified_pairs(database: Path) -> int:
+    """How many image pairs of ``database`` have verified (inlier) matches."""
+    import pycolmap
+
+    db = pycolmap.Database.open(database)
+    try:
+        _, inliers = db.read_two_view_geometry_num_inliers()
+    finally:
+        db.close()
+    return int(sum(1 for count in inliers if count > 0))

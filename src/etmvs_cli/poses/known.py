@@ -42,8 +42,9 @@ def detect_format(path: str | Path) -> str:
 
 
 def image_size(path: Path) -> tuple[int, int]:
-    """``(width, height)`` of an image file; :class:`InputError` naming it if it does not decode."""
-    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    """``(width, height)`` of an image file's stored pixels (the EXIF orientation aside, as COLMAP
+    and the other pose sources take them); :class:`InputError` naming it if it does not decode."""
+    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED | cv2.IMREAD_IGNORE_ORIENTATION)
     if image is None:
         raise InputError("cannot read image (missing, truncated or not an image)", path)
     return int(image.shape[1]), int(image.shape[0])

@@ -1,4 +1,5 @@
-"""Incremental mapping (with the ``auto`` camera-model retry) and merging of partial models."""
+"""Incremental and global mapping (with the ``auto`` camera-model retry), growing a model after a
+second matching pass, and merging of partial models."""
 
 from __future__ import annotations
 
@@ -37,16 +38,58 @@ def _mapping_options(options: SfmOptions):
     return mapping
 
 
-def incremental_models(database: Path, image_dir: Path, models_dir: Path, options: SfmOptions) -> list:
-    """Run the incremental mapper; its models, largest first."""
+def choose_mapper(options: SfmOptions, count: int) -> str:
+    """``incremental`` or ``global`` for ``options.mapper`` and ``count`` images."""
+    if options.mapper != "auto":
+        return options.mapper
+    return "global" if count >= options.global_from else "incremental"
+
+
+def _global_options(options: SfmOptions):
+    import pycolmap
+
+    pipeline = pycolmap.GlobalPipelineOptions()
+    pipeline.num_threads = options.num_threads
+    pipeline.random_seed = options.seed
+    pipeline.min_model_size = MIN_IMAGES
+    pipeline.mapper.num_threads = options.num_threads
+    pipeline.mapper.random_seed = options.seed
+    if options.intrinsics is not None:
+        adjustment = pipeline.mapper.bundle_adjustment
+        adjustment.refine_focal_length = adjustment.refine_principal_point = adjustment.refine_extra_params = False
+    return pipeline
+
+
+def mapper_models(mapper: str, database: Path, image_dir: Path, models_dir: Path, options: SfmOptions) -> list:
+    """Run the ``incremental`` or ``global`` mapper; its models, largest first."""
     import pycolmap
 
     pycolmap.set_random_seed(options.seed)
     if models_dir.exists():
         shutil.rmtree(models_dir)
     models_dir.mkdir(parents=True)
-    found = pycolmap.incremental_mapping(database, image_dir, models_dir, _mapping_options(options))
+    if mapper == "global":
+        found = pycolmap.global_mapping(database, image_dir, models_dir, _global_options(options))
+    else:
+        found = pycolmap.incremental_mapping(database, image_dir, models_dir, _mapping_options(options))
     return sorted(found.values(), key=lambda rec: rec.num_reg_images(), reverse=True)
+
+
+def continue_mapping(model, database: Path, image_dir: Path, work_dir: Path, options: SfmOptions):
+    """``model`` grown by the incremental mapper from the database's matches as they are now (the
+    images it left out registered where they can be); ``model`` itself if that registers no more."""
+    import pycolmap
+
+    if work_dir.exists():
+        shutil.rmtree(work_dir)
+    start, grown = work_dir / "start", work_dir / "grown"
+    start.mkdir(parents=True)
+    grown.mkdir()
+    model.write(start)
+    pycolmap.set_random_seed(options.seed)
+    found = pycolmap.incremental_mapping(database, image_dir, grown, _mapping_options(options), input_path=start)
+    best = max(found.values(), key=lambda rec: rec.num_reg_images(), default=None)
+    return best if best is not None and best.num_reg_images() > model.num_reg_images() else model
 
 
 def set_camera_model(database: Path, model_name: str) -> None:
@@ -72,8 +115,9 @@ def _model_quality(models: list) -> tuple[int, int]:
     return models[0].num_reg_images(), models[0].compute_num_observations()
 
 
-def map_images(database: Path, folder: ImageFolder, sfm_dir: Path, options: SfmOptions) -> tuple[list, str]:
-    """Incremental mapping with the chosen camera model; ``(models largest first, model name)``.
+def map_images(database: Path, folder: ImageFolder, sfm_dir: Path, options: SfmOptions,
+               mapper: str = "incremental") -> tuple[list, str]:
+    """Mapping (``mapper``) with the chosen camera model; ``(models largest first, model name)``.
 
     With ``camera_model="auto"`` the mapper runs twice on the same features and matches, with
     ``SIMPLE_RADIAL`` and with ``SIMPLE_PINHOLE`` cameras, and the run whose largest model
@@ -82,13 +126,13 @@ def map_images(database: Path, folder: ImageFolder, sfm_dir: Path, options: SfmO
     consistent-looking but wrong model with few points.)
     """
     first = first_camera_model(options)
-    models = incremental_models(database, folder.root, sfm_dir / "models", options)
+    models = mapper_models(mapper, database, folder.root, sfm_dir / "models", options)
     if options.camera_model != "auto" or options.intrinsics is not None:
         return models, first
     retry_db = sfm_dir / "database_pinhole.db"
     shutil.copyfile(database, retry_db)
     set_camera_model(retry_db, AUTO_SECOND_MODEL)
-    retry = incremental_models(retry_db, folder.root, sfm_dir / "models_pinhole", options)
+    retry = mapper_models(mapper, retry_db, folder.root, sfm_dir / "models_pinhole", options)
     if _model_quality(retry) > _model_quality(models):
         shutil.move(retry_db, database)
         shutil.rmtree(sfm_dir / "models")

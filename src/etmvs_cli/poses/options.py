@@ -7,7 +7,11 @@ from dataclasses import dataclass
 
 from etmvs_cli.errors import InputError
 
-MATCHERS = ("auto", "exhaustive", "sequential")
+MATCHERS = ("auto", "exhaustive", "sequential", "retrieval")
+MAPPERS = ("auto", "incremental", "global")
+#: When guided matching runs: never, on a second pass over the images the first model leaves
+#: out (``auto``), or on every pair from the start.
+GUIDED = ("auto", "never", "always")
 CAMERA_MODES = ("auto", "single", "per-image")
 #: Camera models offered for structure from motion (COLMAP names).
 CAMERA_MODELS = ("auto", "SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
@@ -22,9 +26,12 @@ class SfmOptions:
 
     ``max_image_size``: longest side the features are extracted at. ``max_features``: per
     image. ``matcher``: ``exhaustive`` (every pair), ``sequential`` (each image with its
-    ``sequential_overlap`` successors in name order, for video frames) or ``auto``
-    (exhaustive up to ``exhaustive_limit`` images, sequential beyond when the names are
-    numbered frames). ``camera_model``: COLMAP camera model to estimate, or ``auto``: mapped
+    ``sequential_overlap`` successors in name order, for video frames), ``retrieval`` (each
+    image with its ``retrieval_neighbours`` most similar ones) or ``auto`` (exhaustive up to
+    ``2 * retrieval_neighbours + 1`` images; beyond, sequential when the names are numbered
+    frames, else retrieval; :func:`etmvs_cli.poses.pairs.choose_matcher`). ``guided``: see
+    :data:`GUIDED`. ``mapper``: ``incremental``, ``global`` (GLOMAP-style global SfM) or ``auto``
+    (incremental up to ``global_from - 1`` images, global from there). ``camera_model``: COLMAP camera model to estimate, or ``auto``: mapped
     both as ``SIMPLE_RADIAL`` and as ``SIMPLE_PINHOLE``, keeping the better model
     (:func:`map_images`). ``camera_mode``:
     ``single`` (one camera shared by all images), ``per-image``, or ``auto`` (shared when all
@@ -38,8 +45,11 @@ class SfmOptions:
     max_image_size: int = 1600
     max_features: int = 8192
     matcher: str = "auto"
-    exhaustive_limit: int = 100
+    retrieval_neighbours: int = 30
     sequential_overlap: int = 10
+    guided: str = "auto"
+    mapper: str = "auto"
+    global_from: int = 200
     camera_model: str = "auto"
     camera_mode: str = "auto"
     intrinsics: tuple[float, float, float, float] | None = None
@@ -55,6 +65,12 @@ class SfmOptions:
             raise InputError(f"--max-features must be at least 100, got {self.max_features}")
         if self.matcher not in MATCHERS:
             raise InputError(f"--matcher must be one of {', '.join(MATCHERS)}, got {self.matcher!r}")
+        if self.mapper not in MAPPERS:
+            raise InputError(f"--mapper must be one of {', '.join(MAPPERS)}, got {self.mapper!r}")
+        if self.guided not in GUIDED:
+            raise InputError(f"--guided must be one of {', '.join(GUIDED)}, got {self.guided!r}")
+        if self.retrieval_neighbours < 1:
+            raise InputError(f"--neighbours must be at least 1, got {self.retrieval_neighbours}")
         if self.camera_mode not in CAMERA_MODES:
             raise InputError(f"--camera-mode must be one of {', '.join(CAMERA_MODES)}, got {self.camera_mode!r}")
         if self.camera_model not in CAMERA_MODELS:

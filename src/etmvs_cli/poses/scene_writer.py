@@ -31,6 +31,7 @@ from etmvs_cli.geometry.view_selection import (
 )
 from etmvs_cli.io.atomic import atomic_path, write_text_atomic
 from etmvs_cli.io.mvsnet import CamFile, PairEntry, write_cam, write_pair
+from etmvs_cli.poses.images import STORED_PIXELS
 from etmvs_cli.poses.model import SparseModel
 
 NUM_PLANES = 192
@@ -119,7 +120,7 @@ def choose_pairs(model: SparseModel, ranges: list[tuple[float, float]], num_sour
 
 
 def write_image_jpeg(source: Path, target: Path, expected_size: tuple[int, int], quality: int) -> None:
-    image = cv2.imread(str(source), cv2.IMREAD_COLOR)
+    image = cv2.imread(str(source), STORED_PIXELS)
     if image is None:
         raise InputError("cannot read image (missing, truncated or not an image)", source)
     height, width = image.shape[:2]

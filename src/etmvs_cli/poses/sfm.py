@@ -1,10 +1,15 @@
-"""Camera poses from a folder of photos with pycolmap: SIFT, matching, incremental mapping,
-merging of partial models, undistortion to pinhole cameras.
+"""Camera poses from a folder of photos with pycolmap: upright copies where EXIF asks, SIFT,
+matching of the chosen pairs, incremental or global mapping, guided matching where images are
+left out, merging of partial models, undistortion to pinhole cameras.
 
 Output layout under ``SFM_DIR``::
 
+    images/                  the photos stored upright, when one of them has an EXIF orientation
+                             that turns it (:func:`etmvs_cli.poses.images.upright_folder`)
     database.db              features and verified matches (COLMAP database)
-    models/<k>/              every model the incremental mapper produced
+    pairs.txt                the last image pairs given to the matcher
+    models/<k>/              every model the mapper produced
+    grown/                   the largest model grown after the guided pass (start/, grown/)
     sparse/                  the model kept: the largest, with the partial models merged in
     undistorted/images/      the registered images, undistorted to pinhole cameras
     undistorted/sparse/      the kept model with those pinhole cameras (COLMAP binary)
@@ -21,11 +26,16 @@ from pathlib import Path
 
 from etmvs_cli.errors import ReconstructionError
 from etmvs_cli.poses.colmap import colmap_logging
-from etmvs_cli.poses.features import extract_features, match
-from etmvs_cli.poses.images import MIN_IMAGES, ImageFolder, scan_images
-from etmvs_cli.poses.mapping import map_images, merge_models
+from etmvs_cli.poses.features import extract_features, match_pairs, read_descriptors, verified_pairs
+from etmvs_cli.poses.images import MIN_IMAGES, ImageFolder, scan_images, upright_folder
+from etmvs_cli.poses.mapping import choose_mapper, continue_mapping, map_images, merge_models
 from etmvs_cli.poses.options import SfmOptions
-from etmvs_cli.poses.pairs import choose_matcher
+from etmvs_cli.poses.pairs import candidate_pairs, choose_matcher
+
+#: The steps of a run, in order (``upright`` only where a photo's EXIF orientation turns it).
+#: ``guided`` (a second, guided matching pass over the pairs of the images the first model left
+#: out, then the model grown) only where the first model leaves images out.
+SFM_STEPS = ("upright", "features", "matching", "mapping", "guided", "merging", "undistortion")
 
 
 @dataclass
@@ -34,7 +44,9 @@ class SfmResult:
 
     ``images``: the readable input images; ``registered``/``left_out``: names; ``points``: sparse
     points of the kept model; ``models``: how many models the mapper made and ``merged`` how
-    many of them were joined into the kept one; ``matcher`` and ``camera_model`` used;
+    many of them were joined into the kept one; ``matcher``, ``mapper`` and ``camera_model``
+    used; ``candidate_pairs`` chosen for matching, ``guided_pairs`` matched again with guidance
+    and ``matched_pairs`` with verified matches in the end;
     ``focal_lengths`` of the kept model's cameras; ``model_dir``/``image_dir``: the undistorted
     pinhole model and images; ``seconds``: per step.
     """
@@ -46,6 +58,10 @@ class SfmResult:
     models: int
     merged: int
     matcher: str
+    mapper: str
+    candidate_pairs: int
+    guided_pairs: int
+    matched_pairs: int
     camera_model: str
     focal_lengths: list[float]
     model_dir: Path
@@ -63,10 +79,18 @@ class SfmResult:
             "models": self.models,
             "merged": self.merged,
             "matcher": self.matcher,
+            "mapper": self.mapper,
+            "candidate_pairs": self.candidate_pairs,
+            "guided_pairs": self.guided_pairs,
+            "matched_pairs": self.matched_pairs,
             "camera_model": self.camera_model,
             "focal_lengths": [round(f, 3) for f in self.focal_lengths],
             "seconds": {k: round(v, 3) for k, v in self.seconds.items()},
         }
+
+
+def _registered_names(reconstruction) -> set[str]:
+    return {reconstruction.images[i].name for i in reconstruction.reg_image_ids()}
 
 
 def undistort(model_dir: Path, image_dir: Path, out_dir: Path, num_threads: int = -1) -> None:
@@ -100,8 +124,7 @@ def run_sfm(
 ) -> SfmResult:
     """Poses for the photos of ``image_dir``, written under ``sfm_dir`` (see the module doc).
 
-    ``on_step(name)`` is called as each step begins (``features``, ``matching``, ``mapping``,
-    ``merging``, ``undistortion``). Raises :class:`InputError` for unusable input and
+    ``on_step(name)`` is called as each step of :data:`SFM_STEPS` begins. Raises :class:`InputError` for unusable input and
     :class:`ReconstructionError` when fewer than 3 images register.
     """
     options = options or SfmOptions()
@@ -120,16 +143,33 @@ def run_sfm(
     def done(name: str) -> None:
         seconds[name] = time.perf_counter() - seconds[name]
 
+    mapper = choose_mapper(options, len(folder.names))
+    pair_file = sfm_dir / "pairs.txt"
     with colmap_logging(options.verbose), _pycolmap_errors(seconds):
+        if folder.turned():
+            step("upright")
+            folder = upright_folder(folder, sfm_dir / "images", options.num_threads)
+            done("upright")
         step("features")
         extract_features(folder, database, options)
         done("features")
         step("matching")
-        match(database, options, matcher)
+        pairs = candidate_pairs(matcher, folder.names, options, lambda: read_descriptors(database, folder.names))
+        match_pairs(database, folder.names, pairs, options, options.guided == "always", pair_file)
         done("matching")
         step("mapping")
-        models, camera_model = map_images(database, folder, sfm_dir, options)
+        models, camera_model = map_images(database, folder, sfm_dir, options, mapper)
         done("mapping")
+        registered = _registered_names(models[0]) if models else set()
+        guided_pairs = [(i, j) for i, j in pairs if not {folder.names[i], folder.names[j]} <= registered]
+        if options.guided == "auto" and guided_pairs:
+            step("guided")
+            match_pairs(database, folder.names, guided_pairs, options, True, pair_file)
+            if len(registered) >= MIN_IMAGES:
+                models[0] = continue_mapping(models[0], database, folder.root, sfm_dir / "grown", options)
+            else:
+                models, camera_model = map_images(database, folder, sfm_dir, options, mapper)
+            done("guided")
         if not models or models[0].num_reg_images() < MIN_IMAGES:
             best = models[0].num_reg_images() if models else 0
             raise ReconstructionError(
@@ -150,7 +190,7 @@ def run_sfm(
         step("undistortion")
         undistort(sparse, folder.root, sfm_dir / "undistorted", options.num_threads)
         done("undistortion")
-    registered = sorted(kept.images[i].name for i in kept.reg_image_ids())
+    registered = sorted(_registered_names(kept))
     return SfmResult(
         images=folder.names,
         registered=registered,
@@ -159,6 +199,10 @@ def run_sfm(
         models=len(models),
         merged=joined,
         matcher=matcher,
+        mapper=mapper,
+        candidate_pairs=len(pairs),
+        guided_pairs=len(guided_pairs) if options.guided == "auto" else (len(pairs) if options.guided == "always" else 0),
+        matched_pairs=verified_pairs(database),
         camera_model=camera_model,
         focal_lengths=[float(c.mean_focal_length()) for c in kept.cameras.values()],
         model_dir=sfm_dir / "undistorted" / "sparse",
