@@ -77,6 +77,15 @@ def test_matcher_choice():
         SfmOptions(matcher="vocab").validate()
 
 
+def errors_against_calibration(model, dino_dir):
+    """Per-image pose errors of a :class:`SparseModel` of dino photos against the calibration."""
+    truth = {c.name: c for c in read_par(dino_dir / "dinoSR_par.txt")}
+    return pose_errors(
+        model.names, model.extrinsics[:, :3, :3], model.extrinsics[:, :3, 3],
+        np.array([truth[n].R for n in model.names]), np.array([truth[n].t for n in model.names]),
+    )
+
+
 @pytest.fixture(scope="module")
 def dino_sfm(dino_dir, tmp_path_factory):
     """Structure from motion on six dino photos at their native 640 x 480, single-threaded (so
@@ -97,11 +106,7 @@ def test_sfm_registers_the_dino_subset_close_to_the_calibration(dino_sfm, dino_d
     model = read_colmap_model(result.model_dir, result.image_dir)
     assert model.names == SUBSET
     assert all((result.image_dir / name).is_file() for name in SUBSET)
-    truth = {c.name: c for c in read_par(dino_dir / "dinoSR_par.txt")}
-    errors = pose_errors(
-        model.names, model.extrinsics[:, :3, :3], model.extrinsics[:, :3, 3],
-        np.array([truth[n].R for n in model.names]), np.array([truth[n].t for n in model.names]),
-    )
+    errors = errors_against_calibration(model, dino_dir)
     # the calibration's principal point is 40 px off the image centre SfM assumes: about 0.7 deg
     assert errors.rotation_deg.max() < 3.0
     assert errors.center_error.max() < 0.03
@@ -123,11 +128,7 @@ def test_both_mappers_register_the_example_close_to_the_calibration(dino_dir, tm
     assert summary["candidate_pairs"] == 28 and 7 <= summary["matched_pairs"] <= 28
     assert {"features", "matching", "mapping", "undistortion"} <= set(summary["seconds"])
     model = read_colmap_model(result.model_dir, result.image_dir)
-    truth = {c.name: c for c in read_par(dino_dir / "dinoSR_par.txt")}
-    errors = pose_errors(
-        model.names, model.extrinsics[:, :3, :3], model.extrinsics[:, :3, 3],
-        np.array([truth[n].R for n in model.names]), np.array([truth[n].t for n in model.names]),
-    )
+    errors = errors_against_calibration(model, dino_dir)
     assert errors.rotation_deg.max() < 3.0
     assert errors.center_error.max() < 0.05
 
@@ -149,10 +150,7 @@ def test_known_intrinsics_are_kept_and_make_the_poses_closer(dino_dir, tmp_path)
     assert len(cameras) == 1
     np.testing.assert_allclose(cameras[0].params, intrinsics, rtol=0, atol=1e-9)  # not refined
     model = read_colmap_model(result.model_dir, result.image_dir)
-    errors = pose_errors(
-        model.names, model.extrinsics[:, :3, :3], model.extrinsics[:, :3, 3],
-        np.array([truth[n].R for n in model.names]), np.array([truth[n].t for n in model.names]),
-    )
+    errors = errors_against_calibration(model, dino_dir)
     # self-calibrated: up to about 3 deg (test above); with the calibrated K about 1 deg
     assert errors.rotation_deg.max() < 2.0
     assert errors.center_error.max() < 0.02

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
+
+from cli_helpers import assert_one_line_error, run_cli
 
 from etmvs_cli.errors import InputError
 from etmvs_cli.io.middlebury import read_par
@@ -87,3 +90,13 @@ def test_retrieval_on_the_dino_ring_finds_the_true_neighbours(dino_dir, tmp_path
     for view in range(16):
         for neighbour in np.argsort(distances[view])[:2]:
             assert (min(view, neighbour), max(view, neighbour)) in pairs, (folder.names[view], folder.names[neighbour])
+
+
+@pytest.mark.parametrize("option, value", [("--mapper", "hierarchical"), ("--guided", "sometimes"),
+                                           ("--neighbours", "0"), ("--matcher", "vocabtree")])
+def test_bad_pose_options_are_one_line_errors(tmp_path, option, value):
+    for i in range(3):
+        cv2.imwrite(str(tmp_path / f"p{i}.png"), np.full((40, 40, 3), 128, np.uint8))
+    result = run_cli("sfm", tmp_path, "--workspace", tmp_path / "ws", option, value)
+    assert_one_line_error(result, option, value)
+    assert not (tmp_path / "ws" / "summary.json").exists()

@@ -63,18 +63,14 @@ class SfmOptions:
             raise InputError(f"--max-image-size must be at least 100 pixels, got {self.max_image_size}")
         if self.max_features < 100:
             raise InputError(f"--max-features must be at least 100, got {self.max_features}")
-        if self.matcher not in MATCHERS:
-            raise InputError(f"--matcher must be one of {', '.join(MATCHERS)}, got {self.matcher!r}")
-        if self.mapper not in MAPPERS:
-            raise InputError(f"--mapper must be one of {', '.join(MAPPERS)}, got {self.mapper!r}")
-        if self.guided not in GUIDED:
-            raise InputError(f"--guided must be one of {', '.join(GUIDED)}, got {self.guided!r}")
+        choices = (("--matcher", self.matcher, MATCHERS), ("--mapper", self.mapper, MAPPERS),
+                   ("--guided", self.guided, GUIDED), ("--camera-mode", self.camera_mode, CAMERA_MODES),
+                   ("--camera-model", self.camera_model, CAMERA_MODELS))
+        for option, value, allowed in choices:
+            if value not in allowed:
+                raise InputError(f"{option} must be one of {', '.join(allowed)}, got {value!r}")
         if self.retrieval_neighbours < 1:
             raise InputError(f"--neighbours must be at least 1, got {self.retrieval_neighbours}")
-        if self.camera_mode not in CAMERA_MODES:
-            raise InputError(f"--camera-mode must be one of {', '.join(CAMERA_MODES)}, got {self.camera_mode!r}")
-        if self.camera_model not in CAMERA_MODELS:
-            raise InputError(f"--camera-model must be one of {', '.join(CAMERA_MODELS)}, got {self.camera_model!r}")
         if self.intrinsics is not None:
             if len(self.intrinsics) != 4 or not all(math.isfinite(v) and v > 0 for v in self.intrinsics):
                 raise InputError(f"--intrinsics must be four positive numbers fx,fy,cx,cy, got {self.intrinsics}")
