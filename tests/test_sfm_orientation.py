@@ -6,11 +6,14 @@ import json
 
 import cv2
 import numpy as np
+import pycolmap
 import pytest
 from PIL import Image
 
 from cli_helpers import run_cli
+from etmvs_cli.poses.features import camera_groups
 from etmvs_cli.poses.images import STORED_PIXELS, exif_orientation, scan_images, upright_folder
+from etmvs_cli.poses.options import SfmOptions
 
 #: Six neighbouring views of the dino ring, as in test_sfm.py.
 SUBSET = [f"dinoSR{i:04d}.png" for i in range(7, 13)]
@@ -57,7 +60,11 @@ def test_each_orientation_is_stored_upright(tmp_path):
     assert folder.sizes["tag6.jpg"] == (64, 96) and folder.sizes["tag1.jpg"] == (96, 64)
     assert folder.turned() == [f"tag{t}.jpg" for t in range(2, 9)]
 
+    # one camera per stored size before turning (landscape, portrait), one for all after
+    assert [len(group) for group in camera_groups(SfmOptions(), folder)] == [4, 4]
     out = upright_folder(folder, tmp_path / "upright")
+    assert camera_groups(SfmOptions(), out) == [out.names]
+    assert len(camera_groups(SfmOptions(camera_mode="per-image"), out)) == 8
     assert out.root == tmp_path / "upright" and out.turned() == []
     expected_bgr = upright[:, :, ::-1]
     for tag in range(1, 9):
@@ -102,6 +109,9 @@ def test_sfm_on_a_mixed_folder_of_turned_and_portrait_photos(dino_dir, tmp_path)
     assert result.exit_code == 0, result.output
     summary = json.loads((workspace / "summary.json").read_text())
     assert summary["registered"] == 6 and summary["views"] == 6
+    # one camera per upright size: the four landscape photos share one, the two portrait ones another
+    cameras = pycolmap.Reconstruction(workspace / "sfm" / "sparse").cameras.values()
+    assert sorted((c.width, c.height) for c in cameras) == [(360, 480), (640, 480)]
     views = json.loads((workspace / "scene" / "views.json").read_text())["views"]
     for view in views:
         scene_image = cv2.imread(str(workspace / "scene" / "images" / f"{view['id']:08d}.jpg"), cv2.IMREAD_COLOR)

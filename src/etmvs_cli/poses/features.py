@@ -35,15 +35,18 @@ def _matching_options(options: SfmOptions):
     return matching, verification
 
 
-def _camera_mode(options: SfmOptions, folder: ImageFolder):
-    import pycolmap
-
+def camera_groups(options: SfmOptions, folder: ImageFolder) -> list[list[str]]:
+    """The images that share one camera: all of them (``single``, or given intrinsics), each
+    alone (``per-image``), or for ``auto`` those of one size (a phone's portrait and landscape
+    shots get a camera each; one camera when all photos have the same size)."""
     if options.camera_mode == "single" or options.intrinsics is not None:
-        return pycolmap.CameraMode.SINGLE
+        return [list(folder.names)]
     if options.camera_mode == "per-image":
-        return pycolmap.CameraMode.PER_IMAGE
-    same_size = len({folder.sizes[n] for n in folder.names}) == 1
-    return pycolmap.CameraMode.SINGLE if same_size else pycolmap.CameraMode.PER_IMAGE
+        return [[name] for name in folder.names]
+    groups: dict[tuple[int, int], list[str]] = {}
+    for name in folder.names:
+        groups.setdefault(folder.sizes[name], []).append(name)
+    return list(groups.values())
 
 
 def first_camera_model(options: SfmOptions) -> str:
@@ -77,11 +80,13 @@ def extract_features(folder: ImageFolder, database: Path, options: SfmOptions) -
     reader.camera_model = first_camera_model(options)
     if options.intrinsics is not None:
         reader.camera_params = ",".join(repr(float(v)) for v in options.intrinsics)
-    mode = _camera_mode(options, folder)
-    # Importing first gives image ids in name order, whatever the extraction threads do.
-    pycolmap.import_images(database, folder.root, camera_mode=mode, image_names=folder.names, options=reader)
+    # Importing first gives image ids in a fixed order (by camera, then name), whatever the
+    # extraction threads do; each call makes one camera in SINGLE mode.
+    for group in camera_groups(options, folder):
+        mode = pycolmap.CameraMode.SINGLE if len(group) > 1 else pycolmap.CameraMode.PER_IMAGE
+        pycolmap.import_images(database, folder.root, camera_mode=mode, image_names=group, options=reader)
     pycolmap.extract_features(
-        database, folder.root, image_names=folder.names, camera_mode=mode, reader_options=reader,
+        database, folder.root, image_names=folder.names, reader_options=reader,
         extraction_options=_extraction_options(options), device=pycolmap.Device.cpu,
     )
 

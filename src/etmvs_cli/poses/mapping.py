@@ -108,6 +108,17 @@ def set_camera_model(database: Path, model_name: str) -> None:
         db.close()
 
 
+def focal_lengths_known(database: Path) -> bool:
+    """Whether every camera of ``database`` has a focal-length prior (from the photos' EXIF)."""
+    import pycolmap
+
+    db = pycolmap.Database.open(database)
+    try:
+        return all(camera.has_prior_focal_length for camera in db.read_all_cameras())
+    finally:
+        db.close()
+
+
 def _model_quality(models: list) -> tuple[int, int]:
     """``(registered images, observations)`` of the largest model: how much of the data it explains."""
     if not models:
@@ -119,15 +130,17 @@ def map_images(database: Path, folder: ImageFolder, sfm_dir: Path, options: SfmO
                mapper: str = "incremental") -> tuple[list, str]:
     """Mapping (``mapper``) with the chosen camera model; ``(models largest first, model name)``.
 
-    With ``camera_model="auto"`` the mapper runs twice on the same features and matches, with
-    ``SIMPLE_RADIAL`` and with ``SIMPLE_PINHOLE`` cameras, and the run whose largest model
-    registers more images, then explains more image observations, wins. (With narrow lenses the
-    distortion parameter can absorb a wrong focal length and lead the radial run into a
-    consistent-looking but wrong model with few points.)
+    With ``camera_model="auto"`` and photos without an EXIF focal length, the mapper runs twice
+    on the same features and matches, with ``SIMPLE_RADIAL`` and with ``SIMPLE_PINHOLE`` cameras,
+    and the run whose largest model registers more images, then explains more image
+    observations, wins. (Without a focal-length prior, with narrow lenses, the distortion
+    parameter can absorb a wrong focal length and lead the radial run into a consistent-looking
+    but wrong model with few points.) Photos whose EXIF gives the focal length are mapped once,
+    with ``SIMPLE_RADIAL``.
     """
     first = first_camera_model(options)
     models = mapper_models(mapper, database, folder.root, sfm_dir / "models", options)
-    if options.camera_model != "auto" or options.intrinsics is not None:
+    if options.camera_model != "auto" or options.intrinsics is not None or focal_lengths_known(database):
         return models, first
     retry_db = sfm_dir / "database_pinhole.db"
     shutil.copyfile(database, retry_db)
