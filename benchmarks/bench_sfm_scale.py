@@ -4,13 +4,14 @@ Renders (once, cached in ``--work``) one procedural object scene of ``etmvs synt
 ``max(--views)`` cameras on a sphere cap (the ``dtu`` rig), JPEG at ``--size``; the capture of n
 views takes every (max / n)-th of them, so each n covers the same cap more densely. For each n
 and each mapper it runs ``run_sfm`` with the default options (``--matcher auto``: exhaustive up
-to 61 photos, retrieval with 30 neighbours beyond) and prints one table row: seconds per step,
-candidate and verified pairs, the registered share and the pose error against the rendered
+to 61 photos, retrieval with 30 neighbours beyond) but one camera model (``SIMPLE_RADIAL``), and
+prints one table row: seconds per step, candidate and verified pairs, the registered share and the pose error against the rendered
 cameras (after a similarity alignment). Results are appended to ``--work/results.json`` as they
 come, and the plot (``--plot``) is drawn from it.
 
     python benchmarks/bench_sfm_scale.py [--views 50,100,200,400] [--mappers incremental,global]
-        [--size 240x320] [--threads -1] [--work DIR] [--plot docs/images/sfm_scaling.png] [--plot-only]
+        [--size 240x320] [--threads -1] [--camera-model SIMPLE_RADIAL] [--work DIR]
+        [--plot docs/images/sfm_scaling.png] [--plot-only]
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import argparse
 import json
 import shutil
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -73,13 +75,13 @@ def subset(all_views: Path, names: list[str], count: int, out: Path) -> list[str
     return chosen
 
 
-def measure(photos: Path, work: Path, truth: dict, mapper: str, threads: int) -> dict:
+def measure(photos: Path, work: Path, truth: dict, mapper: str, options: SfmOptions) -> dict:
     if work.exists():
         shutil.rmtree(work)
     started = time.perf_counter()
     row = {"mapper": mapper}
     try:
-        result = run_sfm(photos, work, SfmOptions(mapper=mapper, num_threads=threads))
+        result = run_sfm(photos, work, replace(options, mapper=mapper))
     except ReconstructionError as exc:
         return {**row, "error": str(exc), "total": time.perf_counter() - started}
     row.update(result.to_json())
@@ -153,6 +155,8 @@ def main() -> None:
     parser.add_argument("--size", default="240x320", help="HEIGHTxWIDTH of the rendered photos")
     parser.add_argument("--seed", type=int, default=3)
     parser.add_argument("--threads", type=int, default=-1)
+    parser.add_argument("--camera-model", default="SIMPLE_RADIAL",
+                        help="as --camera-model of etmvs sfm; auto would map twice (the renders carry no EXIF)")
     parser.add_argument("--work", type=Path, default=Path("/tmp/etmvs_sfm_scale"))
     parser.add_argument("--plot", type=Path, default=REPO / "docs" / "images" / "sfm_scaling.png")
     parser.add_argument("--plot-only", action="store_true", help="draw the plot from --work/results.json")
@@ -170,7 +174,8 @@ def main() -> None:
             photos = args.work / f"n{count}"
             subset(all_views, names, count, photos)
             for mapper in args.mappers.split(","):
-                row = {"views": count, **measure(photos, args.work / "sfm", truth, mapper, args.threads)}
+                options = SfmOptions(num_threads=args.threads, camera_model=args.camera_model)
+                row = {"views": count, **measure(photos, args.work / "sfm", truth, mapper, options)}
                 rows = [r for r in rows if (r["views"], r["mapper"]) != (count, mapper)] + [row]
                 results_path.write_text(json.dumps(rows, indent=1) + "\n")
                 print(table([row]).splitlines()[-1], flush=True)

@@ -31,11 +31,11 @@ class SfmOptions:
     ``2 * retrieval_neighbours + 1`` images; beyond, sequential when the names are numbered
     frames, else retrieval; :func:`etmvs_cli.poses.pairs.choose_matcher`). ``guided``: see
     :data:`GUIDED`. ``mapper``: ``incremental``, ``global`` (GLOMAP-style global SfM) or ``auto``
-    (incremental up to ``global_from - 1`` images, global from there). ``camera_model``: COLMAP camera model to estimate, or ``auto``: mapped
-    both as ``SIMPLE_RADIAL`` and as ``SIMPLE_PINHOLE``, keeping the better model
-    (:func:`map_images`). ``camera_mode``:
-    ``single`` (one camera shared by all images), ``per-image``, or ``auto`` (shared when all
-    images have the same size). ``intrinsics``: ``(fx, fy, cx, cy)`` in pixels of the photos, for
+    (incremental up to ``global_from - 1`` images, global from there). ``camera_model``: COLMAP
+    camera model to estimate, or ``auto``: ``SIMPLE_RADIAL``, and for photos without an EXIF
+    focal length mapped as ``SIMPLE_PINHOLE`` too, keeping the better model
+    (:func:`etmvs_cli.poses.mapping.map_images`). ``camera_mode``: ``single`` (one camera shared
+    by all images), ``per-image``, or ``auto`` (one camera per image size). ``intrinsics``: ``(fx, fy, cx, cy)`` in pixels of the photos, for
     a calibrated camera: one ``PINHOLE`` camera for all images, kept fixed by bundle adjustment
     (only poses and points are estimated). ``merge_models``: join partial models that share at
     least two images into the largest. ``seed``: for RANSAC and the mapper. ``num_threads``:

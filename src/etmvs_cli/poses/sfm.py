@@ -124,8 +124,9 @@ def run_sfm(
 ) -> SfmResult:
     """Poses for the photos of ``image_dir``, written under ``sfm_dir`` (see the module doc).
 
-    ``on_step(name)`` is called as each step of :data:`SFM_STEPS` begins. Raises :class:`InputError` for unusable input and
-    :class:`ReconstructionError` when fewer than 3 images register.
+    ``on_step(name)`` is called as each step of :data:`SFM_STEPS` begins. Raises
+    :class:`InputError` for unusable input and :class:`ReconstructionError` when fewer than 3
+    images register.
     """
     options = options or SfmOptions()
     options.validate()
@@ -156,6 +157,7 @@ def run_sfm(
         step("matching")
         pairs = candidate_pairs(matcher, folder.names, options, lambda: read_descriptors(database, folder.names))
         match_pairs(database, folder.names, pairs, options, options.guided == "always", pair_file)
+        guided_count = len(pairs) if options.guided == "always" else 0
         done("matching")
         step("mapping")
         models, camera_model = map_images(database, folder, sfm_dir, options, mapper)
@@ -165,6 +167,7 @@ def run_sfm(
         if options.guided == "auto" and guided_pairs:
             step("guided")
             match_pairs(database, folder.names, guided_pairs, options, True, pair_file)
+            guided_count = len(guided_pairs)
             if len(registered) >= MIN_IMAGES:
                 models[0] = continue_mapping(models[0], database, folder.root, sfm_dir / "grown", options)
             else:
@@ -201,7 +204,7 @@ def run_sfm(
         matcher=matcher,
         mapper=mapper,
         candidate_pairs=len(pairs),
-        guided_pairs=len(guided_pairs) if options.guided == "auto" else (len(pairs) if options.guided == "always" else 0),
+        guided_pairs=guided_count,
         matched_pairs=verified_pairs(database),
         camera_model=camera_model,
         focal_lengths=[float(c.mean_focal_length()) for c in kept.cameras.values()],
