@@ -2,11 +2,12 @@
 
 Renders (once, cached in ``--work``) one procedural object scene of ``etmvs synth`` seen by
 ``max(--views)`` cameras on a sphere cap (the ``dtu`` rig), JPEG at ``--size``; the capture of n
-views takes every (max / n)-th of them, so each n covers the same cap more densely. For each n
-and each mapper it runs ``run_sfm`` with the default options (``--matcher auto``: exhaustive up
-to 61 photos, retrieval with 30 neighbours beyond) but one camera model (``SIMPLE_RADIAL``), and
-prints one table row: seconds per step, candidate and verified pairs, the registered share and the pose error against the rendered
-cameras (after a similarity alignment). Results are appended to ``--work/results.json`` as they
+views takes every (max / n)-th of them (linked under names that do not tell the order, as in
+a folder of unordered photos), so each n covers the same cap more densely. For each n and each
+mapper it runs ``run_sfm`` with the default options (``--matcher auto``: exhaustive up to 61
+photos, retrieval with 30 neighbours beyond) but one camera model (``SIMPLE_RADIAL``), and
+prints one table row: seconds per step, candidate and verified pairs, the registered share and
+the pose error against the rendered cameras (after a similarity alignment). Results are appended to ``--work/results.json`` as they
 come, and the plot (``--plot``) is drawn from it.
 
     python benchmarks/bench_sfm_scale.py [--views 50,100,200,400] [--mappers incremental,global]
@@ -17,6 +18,7 @@ come, and the plot (``--plot``) is drawn from it.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import shutil
 import time
@@ -63,15 +65,21 @@ def render_capture(folder: Path, views: int, height: int, width: int, seed: int)
     return truth
 
 
+def unordered_name(name: str) -> str:
+    """A name that does not tell the capture order (as in a folder of unordered photos), so that
+    ``--matcher auto`` does not take the rendered frames for a video."""
+    return hashlib.sha1(name.encode()).hexdigest()[:12] + ".jpg"
+
+
 def subset(all_views: Path, names: list[str], count: int, out: Path) -> list[str]:
-    """A folder ``out`` linking every (len / count)-th of ``names``."""
+    """A folder ``out`` linking every (len / count)-th of ``names`` under :func:`unordered_name`."""
     step = len(names) / count
     chosen = [names[int(i * step)] for i in range(count)]
     if out.exists():
         shutil.rmtree(out)
     out.mkdir(parents=True)
     for name in chosen:
-        (out / name).symlink_to(all_views / name)
+        (out / unordered_name(name)).symlink_to(all_views / name)
     return chosen
 
 
@@ -170,6 +178,7 @@ def main() -> None:
         all_views = args.work / f"views_{counts[-1]}_{height}x{width}_seed{args.seed}"
         truth = render_capture(all_views, counts[-1], height, width, args.seed)
         names = sorted(truth)
+        truth.update({unordered_name(name): extrinsic for name, extrinsic in list(truth.items())})
         for count in counts:
             photos = args.work / f"n{count}"
             subset(all_views, names, count, photos)
