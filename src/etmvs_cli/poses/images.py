@@ -136,8 +136,8 @@ def upright_folder(folder: ImageFolder, out_dir: str | Path, num_threads: int = 
     """``folder`` itself when no photo asks to be turned; else a folder ``out_dir`` with every
     photo stored upright (see the module doc), the others linked (or copied) as they are.
 
-    JPEGs are written again at quality 95 without chroma subsampling; the turn is exact (a
-    transpose or flip of the pixels), so nothing else changes.
+    The turn itself is exact (a transpose or flip of the pixels); turned JPEGs are encoded again
+    at quality 95 without chroma subsampling, which changes a pixel by about one grey level.
     """
     turned = set(folder.turned())
     if not turned:
