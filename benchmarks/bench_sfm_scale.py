@@ -3,14 +3,15 @@
 Renders (once, cached in ``--work``) one procedural object scene of ``etmvs synth`` seen by
 ``max(--views)`` cameras on a sphere cap (the ``dtu`` rig), JPEG at ``--size``; the capture of n
 views takes every (max / n)-th of them (linked under names that do not tell the order, as in
-a folder of unordered photos), so each n covers the same cap more densely. For each n and each
-mapper it runs ``run_sfm`` with the default options (``--matcher auto``: exhaustive up to 61
-photos, retrieval with 30 neighbours beyond) but one camera model (``SIMPLE_RADIAL``), and
-prints one table row: seconds per step, candidate and verified pairs, the registered share and
-the pose error against the rendered cameras (after a similarity alignment). Results are appended to ``--work/results.json`` as they
+a folder of unordered photos), so each n covers the same cap more densely. For each n it runs
+``run_sfm`` with the default options (``--matcher auto``: exhaustive up to 61 photos, retrieval
+with 30 neighbours beyond; the incremental mapper) but one camera model (``SIMPLE_RADIAL``), then
+the global mapper on the same features and matches, and prints a table row for each: seconds per
+step, candidate and verified pairs, the registered share and the pose error against the rendered
+cameras (after a similarity alignment). Results are appended to ``--work/results.json`` as they
 come, and the plot (``--plot``) is drawn from it.
 
-    python benchmarks/bench_sfm_scale.py [--views 50,100,200,400] [--mappers incremental,global]
+    python benchmarks/bench_sfm_scale.py [--views 50,100,200,400]
         [--size 240x320] [--threads -1] [--camera-model SIMPLE_RADIAL] [--work DIR]
         [--plot docs/images/sfm_scaling.png] [--plot-only]
 """
@@ -83,7 +84,15 @@ def subset(all_views: Path, names: list[str], count: int, out: Path) -> list[str
     return chosen
 
 
+def errors_row(names: list[str], extrinsics: np.ndarray, truth: dict) -> dict:
+    true = np.array([truth[n] for n in names])
+    errors = pose_errors(names, extrinsics[:, :3, :3], extrinsics[:, :3, 3], true[:, :3, :3], true[:, :3, 3])
+    return {"rotation_error_deg": [float(np.median(errors.rotation_deg)), float(errors.rotation_deg.max())],
+            "center_error": [float(np.median(errors.center_error)), float(errors.center_error.max())]}
+
+
 def measure(photos: Path, work: Path, truth: dict, mapper: str, options: SfmOptions) -> dict:
+    """One whole ``run_sfm`` with ``mapper``; its summary, total seconds and pose errors."""
     if work.exists():
         shutil.rmtree(work)
     started = time.perf_counter()
@@ -95,12 +104,32 @@ def measure(photos: Path, work: Path, truth: dict, mapper: str, options: SfmOpti
     row.update(result.to_json())
     row["total"] = time.perf_counter() - started
     model = read_colmap_model(result.model_dir, result.image_dir)
-    true = np.array([truth[n] for n in model.names])
-    errors = pose_errors(model.names, model.extrinsics[:, :3, :3], model.extrinsics[:, :3, 3],
-                         true[:, :3, :3], true[:, :3, 3])
-    row["rotation_error_deg"] = [float(np.median(errors.rotation_deg)), float(errors.rotation_deg.max())]
-    row["center_error"] = [float(np.median(errors.center_error)), float(errors.center_error.max())]
-    shutil.rmtree(work, ignore_errors=True)
+    row.update(errors_row(model.names, model.extrinsics, truth))
+    return row
+
+
+def global_on_same_matches(photos: Path, work: Path, first: dict, truth: dict, options: SfmOptions) -> dict:
+    """The global mapper on the features and matches of the run ``first`` left in ``work``: its
+    mapping seconds, with the extraction and matching seconds of that run (the same work)."""
+    from etmvs_cli.poses.images import scan_images
+    from etmvs_cli.poses.mapping import mapper_models
+
+    folder = scan_images(photos)
+    database = work / "database_global.db"
+    shutil.copyfile(work / "database.db", database)
+    started = time.perf_counter()
+    models = mapper_models("global", database, folder.root, work / "models_global", replace(options, mapper="global"))
+    mapping = time.perf_counter() - started
+    shared = {k: first["seconds"][k] for k in ("features", "matching") if k in first["seconds"]}
+    row = {"mapper": "global", "matcher": first["matcher"], "candidate_pairs": first["candidate_pairs"],
+           "matched_pairs": first["matched_pairs"], "seconds": {**shared, "mapping": mapping},
+           "total": sum(shared.values()) + mapping, "same_matches_as": "incremental"}
+    if not models:
+        return {**row, "registered": 0, "error": "no model"}
+    best = models[0]
+    images = sorted((best.images[i] for i in best.reg_image_ids()), key=lambda image: image.name)
+    extrinsics = np.array([np.vstack([image.cam_from_world().matrix(), [0, 0, 0, 1]]) for image in images])
+    row.update(registered=len(images), **errors_row([image.name for image in images], extrinsics, truth))
     return row
 
 
@@ -143,9 +172,12 @@ def plot(rows: list[dict], out: Path) -> None:
             right.plot(views, [r["matched_pairs"] for r in done], marker="s", label="verified pairs")
             right.plot(views, 30 * views, color="grey", linestyle="--", label="k n (k = 30)")
             right.plot(views, views * (views - 1) / 2, color="grey", linestyle=":", label="every pair n(n-1)/2")
+    all_views = sorted({r["views"] for r in rows})
     for axis, title, unit in ((left, "seconds per step", "seconds"), (right, "image pairs", "pairs")):
         axis.set_xscale("log")
         axis.set_yscale("log")
+        axis.set_xticks(all_views, [str(v) for v in all_views])
+        axis.minorticks_off()
         axis.set_xlabel("views")
         axis.set_ylabel(unit)
         axis.set_title(title)
@@ -159,7 +191,6 @@ def plot(rows: list[dict], out: Path) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--views", default="50,100,200,400")
-    parser.add_argument("--mappers", default="incremental,global")
     parser.add_argument("--size", default="240x320", help="HEIGHTxWIDTH of the rendered photos")
     parser.add_argument("--seed", type=int, default=3)
     parser.add_argument("--threads", type=int, default=-1)
@@ -182,10 +213,14 @@ def main() -> None:
         for count in counts:
             photos = args.work / f"n{count}"
             subset(all_views, names, count, photos)
-            for mapper in args.mappers.split(","):
-                options = SfmOptions(num_threads=args.threads, camera_model=args.camera_model)
-                row = {"views": count, **measure(photos, args.work / "sfm", truth, mapper, options)}
-                rows = [r for r in rows if (r["views"], r["mapper"]) != (count, mapper)] + [row]
+            options = SfmOptions(num_threads=args.threads, camera_model=args.camera_model)
+            first = {"views": count, **measure(photos, args.work / "sfm", truth, "incremental", options)}
+            new = [first]
+            if "error" not in first:
+                new.append({"views": count, **global_on_same_matches(photos, args.work / "sfm", first, truth, options)})
+            shutil.rmtree(args.work / "sfm", ignore_errors=True)
+            for row in new:
+                rows = [r for r in rows if (r["views"], r["mapper"]) != (count, row["mapper"])] + [row]
                 results_path.write_text(json.dumps(rows, indent=1) + "\n")
                 print(table([row]).splitlines()[-1], flush=True)
     rows.sort(key=lambda r: (r["views"], r["mapper"]))
