@@ -1,7 +1,7 @@
 """How structure from motion grows with the number of photos: a synthetic capture of 50-400 views.
 
 Renders (once, cached in ``--work``) one procedural object scene of ``etmvs synth`` seen by
-``max(--views)`` cameras on a sphere cap (the ``dtu`` rig), JPEG at ``--size``; the capture of n
+``--rig-views`` (400) cameras on a sphere cap (the ``dtu`` rig), JPEG at ``--size``; the capture of n
 views takes every (max / n)-th of them (linked under names that do not tell the order, as in
 a folder of unordered photos), so each n covers the same cap more densely. For each n it runs
 ``run_sfm`` with the default options (``--matcher auto``: exhaustive up to 61 photos, retrieval
@@ -191,6 +191,8 @@ def plot(rows: list[dict], out: Path) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--views", default="50,100,200,400")
+    parser.add_argument("--rig-views", type=int, default=400,
+                        help="cameras of the rendered rig, each n takes every (rig / n)-th (at least max(--views))")
     parser.add_argument("--size", default="240x320", help="HEIGHTxWIDTH of the rendered photos")
     parser.add_argument("--seed", type=int, default=3)
     parser.add_argument("--threads", type=int, default=-1)
@@ -206,8 +208,9 @@ def main() -> None:
     if not args.plot_only:
         counts = sorted(int(v) for v in args.views.split(","))
         height, width = (int(v) for v in args.size.lower().split("x"))
-        all_views = args.work / f"views_{counts[-1]}_{height}x{width}_seed{args.seed}"
-        truth = render_capture(all_views, counts[-1], height, width, args.seed)
+        rig = max(args.rig_views, counts[-1])
+        all_views = args.work / f"views_{rig}_{height}x{width}_seed{args.seed}"
+        truth = render_capture(all_views, rig, height, width, args.seed)
         names = sorted(truth)
         truth.update({unordered_name(name): extrinsic for name, extrinsic in list(truth.items())})
         for count in counts:
