@@ -8,7 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from etmvs_cli.io.atomic import atomic_path
+from etmvs_cli.io.atomic import atomic_path, write_failed
 
 
 def colorize_depth(depth: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:
@@ -71,7 +71,7 @@ def write_image(path: str | Path, image_bgr: np.ndarray) -> None:
     """Write a PNG or JPEG atomically (the suffix picks the format)."""
     with atomic_path(path) as tmp:
         if not cv2.imwrite(str(tmp), image_bgr):
-            raise OSError(f"cannot write image {path}")
+            raise write_failed(path)
 
 
 def render_points(

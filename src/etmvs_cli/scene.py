@@ -13,8 +13,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from etmvs_cli.checks import check_depth_range, warn_far_cameras
 from etmvs_cli.errors import InputError
-from etmvs_cli.geometry.cameras import depth_range, resized_shape, scale_intrinsic, stage_projections
+from etmvs_cli.geometry.cameras import camera_centre, depth_range, resized_shape, scale_intrinsic, stage_projections
 from etmvs_cli.io.mvsnet import CamFile, PairEntry, read_cam, read_pair
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".JPG", ".PNG")
@@ -79,6 +80,8 @@ class Scene:
                 if not cv2.haveImageReader(str(image)):
                     raise InputError("not an image file OpenCV can read", image)
                 self.cams[view] = read_cam(self.cam_path(view))
+                check_depth_range(self.cams[view].depth_line, self.cam_path(view))
+        warn_far_cameras({v: camera_centre(c.extrinsic) for v, c in self.cams.items()}, self.root / "cams")
 
     @property
     def view_ids(self) -> list[int]:

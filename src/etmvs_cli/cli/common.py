@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import errno
 import functools
+import logging
+import os
 import sys
 from collections.abc import Callable
 from typing import TypeVar
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import (
     BarColumn,
     MofNCompleteColumn,
@@ -30,18 +34,67 @@ def fail(message: str) -> None:
     raise typer.Exit(1)
 
 
+#: What to do about an operating-system error, by errno.
+_OS_ADVICE = {
+    errno.ENOSPC: "no space left on the device; free some space or write to another disk, then run the "
+                  "command again (finished files are kept)",
+    errno.EDQUOT: "disk quota exceeded; free some space or write to another disk, then run the command again",
+    errno.EACCES: "permission denied; choose a folder you may write to, or change its permissions",
+    errno.EPERM: "operation not permitted; choose a folder you may write to, or change its permissions",
+    errno.EROFS: "the file system is read-only; choose an output folder on a writable disk",
+    errno.EEXIST: "a file has this name where a folder is needed; remove it or choose another path",
+    errno.ENOTDIR: "a file stands where a folder is needed on this path; remove it or choose another path",
+    errno.EISDIR: "this is a folder where a file is needed; choose a file name",
+    errno.ENOENT: "no such file or folder (was it moved or deleted while the command ran?)",
+    errno.ENAMETOOLONG: "the path is too long for the file system; choose a shorter one",
+    errno.EMFILE: "too many open files; raise the limit (ulimit -n) and run the command again",
+    errno.EIO: "input/output error; the disk may be failing or full",
+}
+
+
+def describe_os_error(exc: OSError) -> str:
+    """One line for an operating-system error: the path at fault and what to do about it."""
+    path = exc.filename2 if exc.errno == errno.EEXIST and exc.filename2 else exc.filename
+    if exc.errno is None and path is None:
+        return str(exc)
+    advice = _OS_ADVICE.get(exc.errno, exc.strerror or str(exc))
+    return f"{os.fsdecode(path)}: {advice}" if path is not None else advice
+
+
+class _WarningLine(logging.Handler):
+    """Prints the library's warnings (logger ``etmvs_cli``) as one yellow line each."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        console.print(f"[yellow]warning:[/] {escape(record.getMessage())}", soft_wrap=True)
+
+
+def _warnings_to_console() -> logging.Handler:
+    logger = logging.getLogger("etmvs_cli")
+    handler = _WarningLine(logging.WARNING)
+    logger.addHandler(handler)
+    if logger.level == logging.NOTSET:
+        logger.setLevel(logging.WARNING)
+    return handler
+
+
 def reports_errors(func: F) -> F:
-    """Turn the library's typed errors (and a Ctrl-C) into one line and a non-zero exit."""
+    """Turn the library's typed errors, operating-system errors (disk full, permission denied,
+    ...) and a Ctrl-C into one line and a non-zero exit; print the library's warnings."""
 
     @functools.wraps(func)
     def wrapper(*args, **kwargs):
+        handler = _warnings_to_console()
         try:
             return func(*args, **kwargs)
         except EtmvsError as exc:
             fail(str(exc))
+        except OSError as exc:
+            fail(describe_os_error(exc))
         except KeyboardInterrupt:
             console.print("[yellow]interrupted[/]: files already finished are kept, nothing is left half-written")
             sys.exit(130)
+        finally:
+            logging.getLogger("etmvs_cli").removeHandler(handler)
 
     return wrapper  # type: ignore[return-value]
 

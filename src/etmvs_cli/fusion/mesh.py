@@ -15,7 +15,7 @@ import numpy as np
 import open3d as o3d
 
 from etmvs_cli.errors import EmptyResultError, InputError
-from etmvs_cli.io.atomic import atomic_path
+from etmvs_cli.io.atomic import atomic_path, write_failed
 from etmvs_cli.io.ply import read_ply
 
 MESH_SUFFIXES = (".ply", ".obj", ".off", ".stl", ".gltf", ".glb")
@@ -90,7 +90,7 @@ def write_mesh(path: str | Path, mesh: o3d.geometry.TriangleMesh) -> None:
     with atomic_path(path) as tmp:
         if not o3d.io.write_triangle_mesh(str(tmp), mesh, write_ascii=False, compressed=False,
                                           print_progress=False):
-            raise InputError("cannot write mesh", path)
+            raise write_failed(path)
 
 
 def mesh_point_cloud(points: np.ndarray, normals: np.ndarray, colors: np.ndarray | None,

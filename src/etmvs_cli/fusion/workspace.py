@@ -24,6 +24,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from etmvs_cli.checks import check_map_values
 from etmvs_cli.errors import InputError
 from etmvs_cli.io.mvsnet import CamFile, PairEntry, read_cam, read_pair, read_pfm
 
@@ -94,6 +95,7 @@ class FusionWorkspace:
                 self._depths.move_to_end(view)
                 return self._depths[view]
             array = self._read_map(self.depth_path(view), "depth map")
+            check_map_values(array, None, self.depth_path(view))
             self._check_camera(view, array.shape)
             depth = torch.from_numpy(array).to(self.device).nan_to_num_(nan=0.0, posinf=0.0, neginf=0.0)
             self._depths[view] = depth
@@ -119,6 +121,7 @@ class FusionWorkspace:
             raise InputError(
                 f"confidence map is {array.shape[1]} x {array.shape[0]} but depth map "
                 f"{self.depth_path(view)} is {width} x {height}", path)
+        check_map_values(self.depth(view).cpu().numpy(), array, self.depth_path(view), path)
         return torch.from_numpy(array).to(self.device)
 
     def image(self, view: int, height: int, width: int) -> np.ndarray:

@@ -69,6 +69,12 @@ def stage_projections(extrinsics: np.ndarray, intrinsics: np.ndarray) -> list[np
     return stages
 
 
+def camera_centre(extrinsic: np.ndarray) -> np.ndarray:
+    """(3,) float64 centre ``-R^T t`` of a (4, 4) world-to-camera extrinsic."""
+    extrinsic = np.asarray(extrinsic, dtype=np.float64)
+    return -extrinsic[:3, :3].T @ extrinsic[:3, 3]
+
+
 def depth_range(cam: CamFile, num_planes: int = 192, interval_scale: float = 1.06) -> tuple[float, float]:
     """``(d_min, d_max)`` of the reference's plane sweep for a cam file's depth line.
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import tempfile
 from collections.abc import Iterator
@@ -15,8 +16,12 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
 
     A run killed inside the block leaves at most a hidden ``.tmp`` file, never a half-written
     ``path``. The temporary name keeps the suffix so that writers that dispatch on it still work.
+    An :class:`OSError` raised inside the block without a file name (a ``write`` on a full disk)
+    gets ``path`` as its file name, so that the message names the file.
     """
     path = Path(path)
+    if path.is_dir():
+        raise IsADirectoryError(errno.EISDIR, os.strerror(errno.EISDIR), str(path))
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}", dir=path.parent)
     os.close(fd)
@@ -25,6 +30,10 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     try:
         yield tmp_path
         os.replace(tmp_path, path)
+    except OSError as exc:
+        if exc.filename is None or exc.filename == str(tmp_path):
+            exc.filename = str(path)
+        raise
     finally:
         if tmp_path.exists():
             tmp_path.unlink()
@@ -40,3 +49,16 @@ def _use_default_permissions(path: Path) -> None:
 def write_text_atomic(path: str | Path, text: str) -> None:
     with atomic_path(path) as tmp:
         tmp.write_text(text)
+
+
+def write_failed(path: str | Path) -> OSError:
+    """The error for a writer that failed without saying why (OpenCV, open3d and torch writers):
+    ``ENOSPC`` when the folder's file system has no space left, ``EIO`` otherwise."""
+    path = Path(path)
+    try:
+        stats = os.statvfs(path.parent)
+        full = stats.f_bavail * stats.f_frsize < 64 * 1024
+    except OSError:
+        full = False
+    code = errno.ENOSPC if full else errno.EIO
+    return OSError(code, os.strerror(code), str(path))

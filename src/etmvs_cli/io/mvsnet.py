@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from etmvs_cli.checks import check_cam_values, check_pair_entries
 from etmvs_cli.errors import InputError
 from etmvs_cli.io.atomic import atomic_path
 
@@ -41,6 +42,16 @@ class CamFile:
     depth_interval: float
     num_depth: float | None = None
     depth_max: float | None = None
+
+    @property
+    def depth_line(self) -> list[float]:
+        """The values of the depth line, as read."""
+        values = [self.depth_min, self.depth_interval]
+        if self.num_depth is not None:
+            values.append(self.num_depth)
+            if self.depth_max is not None:
+                values.append(self.depth_max)
+        return values
 
     @property
     def projection(self) -> np.ndarray:
@@ -73,8 +84,7 @@ def read_cam(path: str | Path, dtype: type = np.float32) -> CamFile:
         raise InputError("cam file needs a 4 x 4 extrinsic and a 3 x 3 intrinsic matrix", path)
     if len(depth_line) < 2:
         raise InputError("cam file lacks the 'depth_min depth_interval' line", path)
-    if not (np.isfinite(extrinsic).all() and np.isfinite(intrinsic).all() and np.isfinite(depth_line).all()):
-        raise InputError("cam file holds a non-finite number", path)
+    check_cam_values(extrinsic.reshape(4, 4), intrinsic.reshape(3, 3), depth_line, path)
     return CamFile(
         extrinsic=extrinsic.reshape(4, 4).astype(dtype),
         intrinsic=intrinsic.reshape(3, 3).astype(dtype),
@@ -128,8 +138,8 @@ def read_pair(path: str | Path) -> list[PairEntry]:
             ref = int(lines[1 + 2 * v])
             values = lines[2 + 2 * v].split()
             n = int(values[0])
-            if len(values) < 1 + 2 * n:
-                raise ValueError(f"view {ref} announces {n} sources but lists fewer")
+            if len(values) != 1 + 2 * n:
+                raise ValueError(f"view {ref} announces {n} sources but lists {(len(values) - 1) / 2:g}")
             entries.append(
                 PairEntry(
                     ref=ref,
@@ -139,6 +149,9 @@ def read_pair(path: str | Path) -> list[PairEntry]:
             )
     except (IndexError, ValueError) as exc:
         raise InputError(f"malformed pair file ({exc or 'truncated'})", path) from None
+    check_pair_entries(entries, path)
+    if len(lines) > 1 + 2 * count:
+        raise InputError(f"the first line announces {count} views but more lines follow", path)
     return entries
 
 

@@ -15,8 +15,9 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from etmvs_cli.checks import check_state_dict_finite
 from etmvs_cli.errors import CheckpointError
-from etmvs_cli.io.atomic import atomic_path
+from etmvs_cli.io.atomic import atomic_path, write_failed
 from etmvs_cli.model.etmvsnet import NUM_STAGES, ETMVSNet
 
 _ET_LAYER = "feature.epipolar_encoder.encoder.layers.0."
@@ -163,6 +164,7 @@ def load_checkpoint(path_or_state: str | os.PathLike | Mapping[str, Any], model:
         origin = str(path_or_state)
         content = _read(Path(path_or_state), map_location)
     state_dict = from_reference_names(_state_dict_of(content, origin))
+    check_state_dict_finite(state_dict, origin)
     model = ETMVSNet() if model is None else model
     check_fit(model, state_dict, origin)
     model.load_state_dict(state_dict, strict=True)
@@ -181,4 +183,7 @@ def save_checkpoint(path: str | os.PathLike, model: nn.Module, **extra: Any) -> 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(path) as tmp:
-        torch.save(content, tmp)
+        try:
+            torch.save(content, tmp)
+        except RuntimeError:  # torch's zip writer reports a failed write (a full disk) this way
+            raise write_failed(path) from None
