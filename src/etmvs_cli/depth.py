@@ -21,8 +21,10 @@ import numpy as np
 import torch
 
 from etmvs_cli.device import resolve_device
+from etmvs_cli.diagnostics import diagnose_view, flat_share
 from etmvs_cli.errors import InputError
 from etmvs_cli.io.atomic import atomic_path
+from etmvs_cli.io.lock import folder_lock
 from etmvs_cli.io.mvsnet import CamFile, write_cam, write_pfm
 from etmvs_cli.preview import depth_preview, write_image
 from etmvs_cli.scene import Scene, ViewSet
@@ -100,18 +102,31 @@ def load_model(options: DepthOptions, device: torch.device) -> torch.nn.Module:
 
 def predict(model: torch.nn.Module, views: ViewSet, device: torch.device) -> tuple[np.ndarray, np.ndarray]:
     """Final-stage ``(depth, confidence)``, both (H, W) float32, for one view set."""
+    return predict_with_flatness(model, views, device)[:2]
+
+
+def predict_with_flatness(model: torch.nn.Module, views: ViewSet,
+                          device: torch.device) -> tuple[np.ndarray, np.ndarray, float]:
+    """:func:`predict`, and the share of pixels whose first-stage probability volume is nearly flat
+    (:func:`etmvs_cli.diagnostics.flat_share`)."""
     images = torch.from_numpy(views.images).unsqueeze(0).to(device)
     projections = [torch.from_numpy(p).unsqueeze(0).to(device) for p in views.proj_matrices]
     depth_min = torch.tensor([views.depth_min], dtype=torch.float32, device=device)
     depth_max = torch.tensor([views.depth_max], dtype=torch.float32, device=device)
     with torch.inference_mode():
-        final = model(images, projections, depth_min, depth_max)[-1]
-    return final.depth[0].cpu().numpy(), final.confidence[0].cpu().numpy()
+        outputs = model(images, projections, depth_min, depth_max)
+    final = outputs[-1]
+    return final.depth[0].cpu().numpy(), final.confidence[0].cpu().numpy(), flat_share(outputs[0].probability)
 
 
-def write_view_outputs(out_dir: Path, views: ViewSet, depth: np.ndarray, confidence: np.ndarray) -> None:
-    """Write the five per-view files of ``views.view_ids[0]``, each atomically."""
+def write_view_outputs(out_dir: Path, views: ViewSet, depth: np.ndarray, confidence: np.ndarray,
+                       flat: float | None = None) -> None:
+    """Write the five per-view files of ``views.view_ids[0]``, each atomically; with ``flat`` (see
+    :func:`predict_with_flatness`) check and diagnose the view first (:func:`diagnose_view`)."""
     paths = output_paths(out_dir, views.view_ids[0])
+    if flat is not None:
+        diagnose_view(out_dir, views.view_ids[0], depth, confidence, flat, views.depth_min, views.depth_max,
+                      views.cam_path or paths["cam"])
     write_pfm(paths["depth"], depth)
     write_pfm(paths["confidence"], confidence)
     interval = (views.depth_max - views.depth_min) / (NUM_PLANES - 1)
@@ -126,6 +141,19 @@ def write_view_outputs(out_dir: Path, views: ViewSet, depth: np.ndarray, confide
 
 
 def run_depth(
+    scene_dir: str | Path,
+    out_dir: str | Path,
+    options: DepthOptions,
+    on_view: Callable[[int, bool], None] | None = None,
+    on_start: Callable[[int], None] | None = None,
+) -> list[int]:
+    """:func:`_run_depth_locked` holding the lock of ``out_dir``: a second run on the same folder
+    stops at once with a message naming the first (:func:`etmvs_cli.io.lock.folder_lock`)."""
+    with folder_lock(out_dir, "etmvs depth"):
+        return _run_depth_locked(scene_dir, out_dir, options, on_view, on_start)
+
+
+def _run_depth_locked(
     scene_dir: str | Path,
     out_dir: str | Path,
     options: DepthOptions,
@@ -162,8 +190,8 @@ def run_depth(
         view_set = scene.load_views(
             view, options.num_views, options.max_width, options.max_height, NUM_PLANES, options.interval_scale
         )
-        depth, confidence = predict(model, view_set, device)
-        write_view_outputs(out_dir, view_set, depth, confidence)
+        depth, confidence, flat = predict_with_flatness(model, view_set, device)
+        write_view_outputs(out_dir, view_set, depth, confidence, flat)
         written.append(view)
         if on_view is not None:
             on_view(view, False)

@@ -28,6 +28,7 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from etmvs_cli.diagnostics import depth_range_notes, describe_flat_views, flat_views, low_keep_notes
 from etmvs_cli.errors import InputError
 from etmvs_cli.io.atomic import write_text_atomic
 from etmvs_cli.scene_writer import SceneOptions
@@ -261,7 +262,10 @@ def _run_views(run: _Run) -> dict:
                           + "; ".join(f"{k} ({v})" for k, v in list(report.left_out.items())[:4]))
     run.summary.update(views=len(report.views))
     run.summary.setdefault("outputs", {})["scene"] = run.ws.relative(run.ws.scene_dir)
-    return {"views": len(report.views), "left_out": report.left_out}
+    notes = depth_range_notes(model, run.options.scene, report)
+    for note in notes:
+        run.progress.note(note)
+    return {"views": len(report.views), "left_out": report.left_out, "depth_range_notes": notes}
 
 
 def _run_depth(run: _Run) -> dict:
@@ -282,6 +286,10 @@ def _run_depth(run: _Run) -> dict:
 
     written = run_depth(run.ws.scene_dir, run.ws.depth_dir, options, on_view=on_view, on_start=on_start)
     write_contact_sheet(run.ws.depth_dir / "preview", run.ws.contact_sheet_path)
+    flat = flat_views(run.ws.depth_dir)
+    if flat:
+        run.summary["flat_views"] = {str(view): share for view, share in flat.items()}
+        run.progress.note(f"depth: {describe_flat_views(flat)}")
     run.summary.setdefault("outputs", {}).update(depth=run.ws.relative(run.ws.depth_dir),
                                                  contact_sheet=run.ws.relative(run.ws.contact_sheet_path))
     return {"views_written": len(written), "views": state["total"]}
@@ -297,11 +305,14 @@ def _run_fusion(run: _Run) -> dict:
     result = fuse_workspace(run.ws.depth_dir, run.ws.cloud_path, options,
                             progress=lambda done, total, _stats: run.progress.update("fusion", done=done, total=total))
     points = int(len(result.points))
+    notes = low_keep_notes(result.views, options.confidence_threshold(), options.method)
+    for note in notes:
+        run.progress.note(note)
     run.summary.update(points=points)
     run.summary.setdefault("outputs", {})["cloud"] = run.ws.relative(run.ws.cloud_path)
     if write_cloud_preview(run.ws.depth_dir, result.points, result.colors, run.ws.cloud_preview_path):
         run.summary["outputs"]["cloud_preview"] = run.ws.relative(run.ws.cloud_preview_path)
-    return {"points": points}
+    return {"points": points, "low_keep_notes": notes}
 
 
 def _run_mesh(run: _Run) -> dict:
@@ -319,7 +330,7 @@ def _run_mesh(run: _Run) -> dict:
 
 #: Top-level summary entries and ``outputs`` entries each stage writes (dropped when it is redone).
 _SUMMARY_KEYS = {"poses": ["images", "registered", "left_out", "sparse_points"], "views": ["views"],
-                 "depth": [], "fusion": ["points"], "mesh": ["mesh"]}
+                 "depth": ["flat_views"], "fusion": ["points"], "mesh": ["mesh"]}
 _OUTPUT_KEYS = {"poses": [], "views": ["scene"], "depth": ["depth", "contact_sheet"],
                 "fusion": ["cloud", "cloud_preview"],
                 "mesh": ["mesh"]}

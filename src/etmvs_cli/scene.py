@@ -36,7 +36,7 @@ class ViewSet:
     ``images`` (V, 3, H, W) float32 in [0, 1], reference first; ``proj_matrices`` 4 arrays
     (V, 2, 4, 4), stage 1 first; ``depth_min``/``depth_max`` of the reference's plane sweep;
     ``view_ids`` (V,); ``intrinsic`` (3, 3) and ``extrinsic`` (4, 4) of the reference at the
-    network input resolution; ``cam`` the reference's cam file as read.
+    network input resolution; ``cam`` the reference's cam file as read, from ``cam_path``.
     """
 
     view_ids: list[int]
@@ -47,6 +47,7 @@ class ViewSet:
     intrinsic: np.ndarray
     extrinsic: np.ndarray
     cam: CamFile
+    cam_path: Path | None = None
 
 
 class Scene:
@@ -149,4 +150,5 @@ class Scene:
             intrinsic=intrinsics[0],
             extrinsic=extrinsics[0],
             cam=cams[0],
+            cam_path=self.cam_path(ref),
         )

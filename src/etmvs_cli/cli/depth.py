@@ -28,6 +28,7 @@ def depth(
 ) -> None:
     """Estimate a depth and a confidence map for every view of an MVSNet-layout scene."""
     from etmvs_cli.depth import DepthOptions, run_depth
+    from etmvs_cli.diagnostics import describe_flat_views, flat_views
 
     ndepth_values = parse_int_list(ndepths, "--ndepths") or []
     options = DepthOptions(
@@ -59,3 +60,6 @@ def depth(
         written = run_depth(scene, out, options, on_view=on_view, on_start=on_start)
     note = f" ({len(skipped)} already done, skipped; --overwrite recomputes them)" if skipped else ""
     console.print(f"[green]depth[/]: {len(written)} view(s) written to {out}{note}")
+    flat = flat_views(out, options.views)
+    if flat:
+        console.print(f"[yellow]warning:[/] {describe_flat_views(flat)}")

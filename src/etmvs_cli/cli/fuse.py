@@ -51,6 +51,7 @@ def fuse(
         "--save-masks", help="Write photometric / geometric / final mask PNGs per view to <out stem>_masks/.")] = False,
 ) -> None:
     """Fuse depth maps into a coloured point cloud with normals; statistics go to <out stem>.stats.json."""
+    from etmvs_cli.diagnostics import low_keep_notes
     from etmvs_cli.fusion import FusionOptions
     from etmvs_cli.fusion.mesh import MESH_SUFFIXES, MeshOptions, mesh_point_cloud
 
@@ -70,6 +71,8 @@ def fuse(
     result = _fuse_with_progress(workspace, out, options)
     console.print(f"[green]wrote[/] {result.ply_path} ({result.num_points:,} points from {len(result.views)} views, "
                   f"{result.seconds['total']:.1f} s); statistics in {result.stats_path}")
+    for note in low_keep_notes(result.views, options.confidence_threshold(), options.method):
+        console.print(f"[yellow]note[/]: {note}", soft_wrap=True)
     if result.mask_dir is not None:
         console.print(f"masks in {result.mask_dir}")
     if mesh is not None:

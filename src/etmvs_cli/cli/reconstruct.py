@@ -69,6 +69,11 @@ def print_summary(summary: dict, workspace: Path) -> None:
     if summary.get("mesh"):
         parts.append(f"mesh of {summary['mesh'].get('faces', 0):,} triangles")
     console.print(f"[green]done[/]: {', '.join(parts)}")
+    if summary.get("flat_views"):
+        from etmvs_cli.diagnostics import describe_flat_views
+
+        flat = {int(view): share for view, share in summary["flat_views"].items()}
+        console.print(f"  [yellow]warning[/]: {describe_flat_views(flat)}")
     for key in ("cloud", "mesh", "contact_sheet", "cloud_preview", "scene"):
         path = summary.get("outputs", {}).get(key)
         if path:
