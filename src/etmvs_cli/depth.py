@@ -23,7 +23,7 @@ import torch
 from etmvs_cli.device import resolve_device
 from etmvs_cli.diagnostics import diagnose_view, flat_share
 from etmvs_cli.errors import InputError
-from etmvs_cli.io.atomic import atomic_path
+from etmvs_cli.io.atomic import atomic_path, remove_temporaries
 from etmvs_cli.io.lock import folder_lock
 from etmvs_cli.io.mvsnet import CamFile, write_cam, write_pfm
 from etmvs_cli.preview import depth_preview, write_image
@@ -148,8 +148,10 @@ def run_depth(
     on_start: Callable[[int], None] | None = None,
 ) -> list[int]:
     """:func:`_run_depth_locked` holding the lock of ``out_dir``: a second run on the same folder
-    stops at once with a message naming the first (:func:`etmvs_cli.io.lock.folder_lock`)."""
+    stops at once with a message naming the first (:func:`etmvs_cli.io.lock.folder_lock`). The
+    temporaries a killed run left there are removed first."""
     with folder_lock(out_dir, "etmvs depth"):
+        remove_temporaries(out_dir)
         return _run_depth_locked(scene_dir, out_dir, options, on_view, on_start)
 
 

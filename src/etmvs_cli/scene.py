@@ -122,7 +122,11 @@ class Scene:
         images, extrinsics, intrinsics, cams = [], [], [], []
         target: tuple[int, int] | None = None
         for view in view_ids:
-            image = read_image_rgb(self.image_path(view))
+            image_path = self.image_path(view)
+            if image_path is None:
+                raise InputError(f"the image of view {view} is gone (moved or deleted while the command ran?)",
+                                 self.root / "images" / f"{view:08d}.jpg")
+            image = read_image_rgb(image_path)
             cam = self.cams[view]
             height, width = image.shape[:2]
             if target is None:

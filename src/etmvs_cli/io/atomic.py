@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import os
+import re
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -37,6 +38,27 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     finally:
         if tmp_path.exists():
             tmp_path.unlink()
+
+
+#: the names :func:`atomic_path` gives its temporaries: ``.{stem}.{8 random characters}.tmp{suffix}``
+_TEMPORARY_NAME = re.compile(r"^\..+\.[A-Za-z0-9_]{8}\.tmp(\.[^.]+)?$")
+
+
+def remove_temporaries(folder: str | Path) -> list[Path]:
+    """Remove the temporaries a killed run left in ``folder`` and its subfolders; returns them.
+
+    Only safe while no other process writes there (hold the folder's lock,
+    :func:`etmvs_cli.io.lock.folder_lock`).
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    removed = []
+    for path in folder.rglob(".*.tmp*"):
+        if path.is_file() and _TEMPORARY_NAME.match(path.name):
+            path.unlink(missing_ok=True)
+            removed.append(path)
+    return removed
 
 
 def _use_default_permissions(path: Path) -> None:

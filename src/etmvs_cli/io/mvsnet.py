@@ -133,6 +133,8 @@ def read_pair(path: str | Path) -> list[PairEntry]:
         raise InputError(f"cannot read pair file ({exc.__class__.__name__})", path) from None
     try:
         count = int(lines[0])
+        if len(lines) < 1 + 2 * count:
+            raise ValueError(f"the first line announces {count} views but {(len(lines) - 1) // 2} follow")
         entries = []
         for v in range(count):
             ref = int(lines[1 + 2 * v])

@@ -163,8 +163,9 @@ def load_checkpoint(path_or_state: str | os.PathLike | Mapping[str, Any], model:
     else:
         origin = str(path_or_state)
         content = _read(Path(path_or_state), map_location)
-    state_dict = from_reference_names(_state_dict_of(content, origin))
-    check_state_dict_finite(state_dict, origin)
+    stored = _state_dict_of(content, origin)
+    check_state_dict_finite(stored, origin)
+    state_dict = from_reference_names(stored)
     model = ETMVSNet() if model is None else model
     check_fit(model, state_dict, origin)
     model.load_state_dict(state_dict, strict=True)
