@@ -447,6 +447,8 @@ class _Run:
                    on_progress: Callable[[TrainProgress], None] | None) -> str:
         """The rest of the current epoch: ``"finished"``, or why it stopped early."""
         config = self.config
+        if config.max_steps is not None and self.step >= config.max_steps:
+            return "max steps"  # a run resumed after its last step (killed while saving) has nothing left to do
         for batch in loader:
             batch = _to_device(batch, self.device)
             closes = (len(self.window) + 1 >= config.log_every or self.epoch_step + 1 >= self.steps_per_epoch
