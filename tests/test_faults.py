@@ -316,3 +316,36 @@ def test_fusion_explains_views_that_keep_little(tiny_depth, tmp_path):
     assert low, stats  # the tiny views of the small fixture model keep little
     assert [int(n.split()[3]) for n in notes] == low
     assert all("photometric test (confidence > 0.55" in n and "geometric test (dynamic" in n for n in notes)
+
+
+def _posed_points_model(tiny_scene: Path, with_stray_point: bool):
+    """The tiny scene's cameras with 300 points on the object (0.55-0.7 in front of the cameras) and,
+    optionally, a stray point close to camera 0, seen 12 times."""
+    from etmvs_cli.sparse_model import SparseModel
+
+    cams = [read_cam(tiny_scene / "cams" / f"{v:08d}_cam.txt", dtype=np.float64) for v in range(4)]
+    rng = np.random.default_rng(3)
+    centre = np.linalg.inv(cams[0].extrinsic)[:3, :4] @ np.array([0.0, 0.0, 0.62, 1.0])
+    points = centre + rng.uniform(-0.03, 0.03, size=(300, 3))
+    if with_stray_point:
+        stray = np.linalg.inv(cams[0].extrinsic)[:3, :4] @ np.array([0, 0, 0.05, 1.0])
+        points = np.vstack([points, np.tile(stray, (12, 1))])  # 4 % of the points: below the 1st percentile
+    return SparseModel(names=[f"{v:08d}.jpg" for v in range(4)], image_dir=tiny_scene / "images",
+                       intrinsics=[c.intrinsic for c in cams], extrinsics=[c.extrinsic for c in cams],
+                       sizes=[(160, 120)] * 4, points=points, observations=[np.arange(len(points))] * 4)
+
+
+def test_depth_range_notes_say_how_ranges_were_chosen(tiny_scene, tmp_path):
+    from etmvs_cli.diagnostics import depth_range_notes
+    from etmvs_cli.scene_writer import SceneOptions, write_scene
+
+    model = _posed_points_model(tiny_scene, with_stray_point=False)
+    options = SceneOptions(depth_range=(0.3, 0.5))
+    notes = depth_range_notes(model, options, write_scene(model, tmp_path / "given", options))
+    assert len(notes) == 4 and all("given by --depth-range" in n and "100% of the sparse points" in n for n in notes)
+    options = SceneOptions()
+    assert depth_range_notes(model, options, write_scene(model, tmp_path / "points", options)) == []
+    model = _posed_points_model(tiny_scene, with_stray_point=True)
+    notes = depth_range_notes(model, options, write_scene(model, tmp_path / "stray", options))
+    assert len(notes) == 1 and "clamped at half the nearest point's depth for" in notes[0], notes
+    assert "from the sparse points each view sees" in notes[0]
