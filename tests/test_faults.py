@@ -129,6 +129,7 @@ def test_a_checkpoint_with_nan_is_refused(scene, tmp_path, checkpoint):
     assert_one_line_error(result, "diverged.ckpt", name, "non-finite")
 
 
+@pytest.mark.slow
 def test_maps_with_nan_are_refused_by_fusion(tiny_depth, tmp_path):
     workspace = Path(shutil.copytree(tiny_depth, tmp_path / "ws"))
     confidence_path = workspace / "confidence" / "00000001.pfm"
@@ -148,6 +149,7 @@ def test_maps_with_nan_are_refused_by_fusion(tiny_depth, tmp_path):
 # --- the operating system -----------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_an_output_path_that_is_a_file(scene, tmp_path, checkpoint, tiny_depth):
     blocker = tmp_path / "taken"
     blocker.write_text("not a folder")
@@ -180,6 +182,7 @@ def test_a_folder_root_may_not_write(scene, tmp_path, checkpoint):
     assert_one_line_error(result, "/sys/kernel/etmvs_out", "not permitted")
 
 
+@pytest.mark.slow
 def test_a_full_disk(scene, tmp_path, checkpoint, tiny_depth):
     with mounted_tmpfs(tmp_path / "small_disk", "size=120k") as disk:
         result = run_cli("depth", scene, "--out", disk / "out", "--weights", checkpoint, *TINY)
@@ -203,6 +206,7 @@ def test_a_full_disk(scene, tmp_path, checkpoint, tiny_depth):
         assert not (disk / "weights.ckpt").exists() and not check_left_behind(disk)
 
 
+@pytest.mark.slow
 def test_an_input_that_vanishes_mid_run(scene, tmp_path, checkpoint):
     from etmvs_cli.depth import DepthOptions, run_depth
     from etmvs_cli.errors import InputError
@@ -255,6 +259,7 @@ def test_two_depth_processes_on_one_folder(scene, tmp_path, checkpoint):
 # --- awkward photos and paths -------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_mixed_photos_in_a_folder_with_spaces_and_accents(tiny_scene, tmp_path, checkpoint):
     """16-bit, RGBA and grey PNGs and a photo of another size in one scene, under a name with
     spaces and non-ASCII letters: depth and fusion run; the 16-bit and RGBA photos decode to the
@@ -293,6 +298,7 @@ def test_mixed_photos_in_a_folder_with_spaces_and_accents(tiny_scene, tmp_path, 
 # --- diagnostics --------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_a_wrong_depth_range_is_reported_as_a_flat_volume(scene, tmp_path, checkpoint):
     """View 0's range moved far behind the object: its volume is flat, the others are not."""
     _edit_cam_line(scene / "cams" / "00000000_cam.txt", 11, "2.0 0.01")
@@ -307,6 +313,7 @@ def test_a_wrong_depth_range_is_reported_as_a_flat_volume(scene, tmp_path, check
     assert diagnosis["flat"] > 0.5 > json.loads((out / "diagnostics" / "00000001.json").read_text())["flat"]
 
 
+@pytest.mark.slow
 def test_fusion_explains_views_that_keep_little(tiny_depth, tmp_path):
     result = run_cli("fuse", tiny_depth, "--out", tmp_path / "cloud.ply", "--device", "cpu")
     assert result.exit_code == 0, result.output
@@ -349,3 +356,13 @@ def test_depth_range_notes_say_how_ranges_were_chosen(tiny_scene, tmp_path):
     notes = depth_range_notes(model, options, write_scene(model, tmp_path / "stray", options))
     assert len(notes) == 1 and "clamped at half the nearest point's depth for" in notes[0], notes
     assert "from the sparse points each view sees" in notes[0]
+
+
+def test_a_second_reconstruct_on_a_locked_workspace_stops(tmp_path):
+    workspace = tmp_path / "ws"
+    with folder_lock(workspace, "etmvs reconstruct (a test)"):
+        result = run_cli("reconstruct", tmp_path, "--workspace", workspace)
+        assert_one_line_error(result, "ws", "another run is writing into this folder", "etmvs reconstruct (a test)")
+        result = run_cli("import", tmp_path, "--workspace", workspace)
+        assert_one_line_error(result, "another run is writing into this folder")
+    assert not (workspace / "summary.json").exists()

@@ -17,9 +17,9 @@ import subprocess
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 import torch
+from scipy.spatial import cKDTree
 
 from etmvs_cli.io.ply import read_ply
 from fault_helpers import TINY, check_left_behind, etmvs_command, process_env, run_etmvs, small_scene
@@ -65,10 +65,6 @@ def _kill_during_write(args, write: int) -> None:
 def _same_files(expected: Path, actual: Path, names: list[str]) -> None:
     for name in names:
         assert (expected / name).read_bytes() == (actual / name).read_bytes(), name
-
-
-def _sorted_rows(array: np.ndarray) -> np.ndarray:
-    return array[np.lexsort(array.T[::-1])]
 
 
 def read_ply_faces(path: Path) -> int:
@@ -137,7 +133,8 @@ def test_reconstruct_killed_anywhere(scene, checkpoint, tmp_path):
     # come in another order and differ in the last float32 bit (~1e-7 here, on an object 0.1 across)
     expected, actual = read_ply(straight / "mesh.ply"), read_ply(ws / "mesh.ply")
     assert read_ply_faces(straight / "mesh.ply") == read_ply_faces(ws / "mesh.ply")
-    np.testing.assert_allclose(_sorted_rows(expected["points"]), _sorted_rows(actual["points"]), rtol=0, atol=1e-6)
+    for one, other in ((expected["points"], actual["points"]), (actual["points"], expected["points"])):
+        assert len(one) == len(other) and cKDTree(other).query(one)[0].max() < 1e-6
 
 
 def test_train_killed_anywhere(tmp_path):

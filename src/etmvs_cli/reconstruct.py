@@ -31,6 +31,7 @@ from pathlib import Path
 from etmvs_cli.diagnostics import depth_range_notes, describe_flat_views, flat_views, low_keep_notes
 from etmvs_cli.errors import InputError
 from etmvs_cli.io.atomic import write_text_atomic
+from etmvs_cli.io.lock import folder_lock
 from etmvs_cli.scene_writer import SceneOptions
 from etmvs_cli.sfm import SfmOptions
 
@@ -387,8 +388,14 @@ def run_pipeline(
 
     ``images_dir``: the photos (only needed while the poses stage has to run). Finished stages
     are skipped unless ``from_stage`` names them or an earlier stage. Raises the library's
-    typed errors; the summary then records the failed stage.
+    typed errors; the summary then records the failed stage. A second run on the same
+    workspace stops at once (:func:`etmvs_cli.io.lock.folder_lock`).
     """
+    with folder_lock(Workspace(workspace).root, "etmvs reconstruct"):
+        return _run_pipeline_locked(workspace, images_dir, options, last_stage, from_stage, progress)
+
+
+def _run_pipeline_locked(workspace, images_dir, options, last_stage, from_stage, progress) -> dict:
     options = options or PipelineOptions()
     progress = progress or Progress()
     if last_stage not in STAGES:
@@ -534,6 +541,11 @@ def import_into_workspace(
     progress: Progress | None = None,
 ) -> dict:
     """Known poses into a workspace (``poses`` and ``views`` done), ready for the depth stage."""
+    with folder_lock(Workspace(workspace).root, "etmvs import"):
+        return _import_locked(workspace, path, fmt, images_dir, scene_options, progress)
+
+
+def _import_locked(workspace, path, fmt, images_dir, scene_options, progress) -> dict:
     from etmvs_cli.known_poses import detect_format, import_poses
 
     progress = progress or Progress()

@@ -29,7 +29,7 @@ from etmvs_cli.geometry.view_selection import (
     point_depths,
     select_sources,
 )
-from etmvs_cli.io.atomic import atomic_path, write_text_atomic
+from etmvs_cli.io.atomic import atomic_path, write_failed, write_text_atomic
 from etmvs_cli.io.mvsnet import CamFile, PairEntry, write_cam, write_pair
 from etmvs_cli.sparse_model import SparseModel
 
@@ -129,7 +129,7 @@ def write_image_jpeg(source: Path, target: Path, expected_size: tuple[int, int],
         )
     with atomic_path(target) as tmp:
         if not cv2.imwrite(str(tmp), image, [cv2.IMWRITE_JPEG_QUALITY, int(quality)]):
-            raise OSError(f"cannot write {target}")
+            raise write_failed(target)
 
 
 def write_scene(

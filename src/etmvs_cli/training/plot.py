@@ -9,7 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from etmvs_cli.io.atomic import atomic_path
+from etmvs_cli.io.atomic import atomic_path, write_failed
 
 _COLOURS = [(200, 80, 30), (40, 160, 40), (30, 30, 200), (160, 40, 160), (0, 140, 200), (90, 90, 90)]
 
@@ -98,5 +98,6 @@ def plot_curves(log_path: str | Path, out_path: str | Path, size: tuple[int, int
     image = np.concatenate([np.concatenate([train, val_loss], 1), np.concatenate([accuracy, error], 1)], 0)
     out_path = Path(out_path)
     with atomic_path(out_path) as tmp:
-        cv2.imwrite(str(tmp), image)
+        if not cv2.imwrite(str(tmp), image):
+            raise write_failed(out_path)
     return out_path

@@ -32,7 +32,7 @@ import cv2
 import numpy as np
 
 from etmvs_cli.errors import InputError
-from etmvs_cli.io.atomic import atomic_path, write_text_atomic
+from etmvs_cli.io.atomic import atomic_path, write_failed, write_text_atomic
 from etmvs_cli.io.mvsnet import CamFile, write_cam, write_pair, write_pfm
 from etmvs_cli.training.synth.pairs import back_project, rank_sources
 from etmvs_cli.training.synth.render import Renderer, draw_lighting, surface_is_foreground
@@ -145,7 +145,8 @@ def _write_image(path: Path, image: np.ndarray, jpeg_quality: int) -> None:
 
 def _write_mask(path: Path, mask: np.ndarray) -> None:
     with atomic_path(path) as tmp:
-        cv2.imwrite(str(tmp), mask.astype(np.uint8) * 255)
+        if not cv2.imwrite(str(tmp), mask.astype(np.uint8) * 255):
+            raise write_failed(path)
 
 
 def _write_depth(folder: Path, view: int, depth: np.ndarray, depth_format: str) -> None:
