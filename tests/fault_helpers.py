@@ -12,7 +12,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from etmvs_cli.io.atomic import _TEMPORARY_NAME
+from etmvs_cli.io.atomic import is_temporary
 from etmvs_cli.io.mvsnet import PairEntry, read_cam, read_pair, read_pfm, write_cam, write_pair
 from etmvs_cli.io.ply import read_ply
 
@@ -78,7 +78,7 @@ def check_left_behind(folder: Path) -> list[Path]:
     which are returned."""
     temporaries = []
     for path in sorted(p for p in folder.rglob("*") if p.is_file()):
-        if _TEMPORARY_NAME.match(path.name):
+        if is_temporary(path):
             temporaries.append(path)
             continue
         try:

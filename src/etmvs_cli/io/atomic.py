@@ -44,6 +44,11 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
 _TEMPORARY_NAME = re.compile(r"^\..+\.[A-Za-z0-9_]{8}\.tmp(\.[^.]+)?$")
 
 
+def is_temporary(path: str | Path) -> bool:
+    """Whether ``path`` is named as :func:`atomic_path` names its temporaries."""
+    return _TEMPORARY_NAME.match(Path(path).name) is not None
+
+
 def remove_temporaries(folder: str | Path) -> list[Path]:
     """Remove the temporaries a killed run left in ``folder`` and its subfolders; returns them.
 
@@ -55,7 +60,7 @@ def remove_temporaries(folder: str | Path) -> list[Path]:
         return []
     removed = []
     for path in folder.rglob(".*.tmp*"):
-        if path.is_file() and _TEMPORARY_NAME.match(path.name):
+        if path.is_file() and is_temporary(path):
             path.unlink(missing_ok=True)
             removed.append(path)
     return removed
