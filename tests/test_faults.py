@@ -9,6 +9,7 @@ import errno
 import json
 import logging
 import shutil
+import signal
 import subprocess
 import time
 from pathlib import Path
@@ -179,7 +180,8 @@ def test_a_folder_root_may_not_write(scene, tmp_path, checkpoint):
         shutil.rmtree(target, ignore_errors=True)
         pytest.skip("no folder refuses writing here (/sys/kernel accepted a new folder)")
     result = run_cli("depth", scene, "--out", target, "--weights", checkpoint, *TINY)
-    assert_one_line_error(result, "/sys/kernel/etmvs_out", "not permitted")
+    line = assert_one_line_error(result, "/sys/kernel/etmvs_out")
+    assert "operation not permitted" in line or "permission denied" in line, line
 
 
 @pytest.mark.slow
@@ -234,24 +236,27 @@ def test_a_second_run_on_a_locked_folder_stops_with_a_message(scene, tmp_path, c
 
 @pytest.mark.slow
 def test_two_depth_processes_on_one_folder(scene, tmp_path, checkpoint):
-    """Started together: one writes every map, the other stops at once with the message; the maps
-    are those of a lone run."""
+    """The second of two runs on one folder stops at once with the message, while the first (held
+    still with SIGSTOP meanwhile) goes on to write every map."""
     out = tmp_path / "out"
     args = ["depth", scene, "--out", out, "--weights", checkpoint, *TINY]
     first = subprocess.Popen(etmvs_command(*args), env=process_env(), text=True, stdout=subprocess.PIPE,
                              stderr=subprocess.STDOUT)
-    deadline = time.monotonic() + 120
-    while not (out / LOCK_NAME).exists():
-        assert first.poll() is None and time.monotonic() < deadline
-        time.sleep(0.05)
-    second = subprocess.run(etmvs_command(*args), env=process_env(), text=True, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, timeout=120)
-    first_output, _ = first.communicate(timeout=300)
+    try:
+        deadline = time.monotonic() + 120
+        while not (out / LOCK_NAME).exists() or not (out / LOCK_NAME).read_text():
+            assert first.poll() is None and time.monotonic() < deadline
+            time.sleep(0.02)
+        first.send_signal(signal.SIGSTOP)
+        second = subprocess.run(etmvs_command(*args), env=process_env(), text=True, stdout=subprocess.PIPE,
+                                stderr=subprocess.STDOUT, timeout=120)
+        first.send_signal(signal.SIGCONT)
+        first_output, _ = first.communicate(timeout=300)
+    finally:
+        first.kill()
+    assert second.returncode == 1 and "Traceback" not in second.stdout
+    assert f"another run is writing into this folder: 'etmvs depth' (pid {first.pid}" in second.stdout
     assert first.returncode == 0, first_output
-    if second.returncode == 0:  # the first had already finished: the second found every view done
-        assert "already done" in second.stdout
-    else:
-        assert "another run is writing into this folder" in second.stdout and "Traceback" not in second.stdout
     assert len(list((out / "depth_est").glob("*.pfm"))) == 4
     assert check_left_behind(out) == []
 
