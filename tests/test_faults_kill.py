@@ -77,10 +77,21 @@ def _relative_files(folder: Path) -> list[str]:
     return sorted(p.relative_to(folder).as_posix() for p in folder.rglob("*") if p.is_file())
 
 
-def test_depth_killed_anywhere(scene, checkpoint, tmp_path):
+def _depth_args(scene: Path, checkpoint: Path, out: Path) -> list:
+    return ["depth", scene, "--out", out, "--weights", checkpoint, *TINY]
+
+
+@pytest.fixture(scope="module")
+def straight_depth(scene, checkpoint, tmp_path_factory) -> tuple[Path, float]:
+    """The uninterrupted ``etmvs depth`` of the scene, and how long it took."""
+    out = tmp_path_factory.mktemp("straight") / "depth"
+    return out, _timed(*_depth_args(scene, checkpoint, out))
+
+
+def test_depth_killed_anywhere(scene, checkpoint, straight_depth, tmp_path):
     rng = random.Random(SEED)
-    args = lambda out: ["depth", scene, "--out", out, "--weights", checkpoint, *TINY]  # noqa: E731
-    seconds = _timed(*args(tmp_path / "straight"))
+    args = lambda out: _depth_args(scene, checkpoint, out)  # noqa: E731
+    straight, seconds = straight_depth
     out = tmp_path / "killed"
     _kill_during_write(args(out), write=4)  # view 0's confidence map, half written
     check_left_behind(out)
@@ -91,13 +102,12 @@ def test_depth_killed_anywhere(scene, checkpoint, tmp_path):
     result = run_etmvs(*args(out))
     assert result.returncode == 0, result.stdout
     assert check_left_behind(out) == []  # the last run cleared the temporaries of the killed ones
-    assert _relative_files(out) == _relative_files(tmp_path / "straight")
-    _same_files(tmp_path / "straight", out, _relative_files(out))
+    assert _relative_files(out) == _relative_files(straight)
+    _same_files(straight, out, _relative_files(out))
 
 
-def test_fuse_killed_anywhere(scene, checkpoint, tmp_path):
-    depth = tmp_path / "depth"
-    assert run_etmvs("depth", scene, "--out", depth, "--weights", checkpoint, *TINY).returncode == 0
+def test_fuse_killed_anywhere(straight_depth, tmp_path):
+    depth = Path(shutil.copytree(straight_depth[0], tmp_path / "depth"))
     args = lambda cloud: ["fuse", depth, "--out", cloud, "--device", "cpu", "--conf", "0.3"]  # noqa: E731
     _timed(*args(tmp_path / "straight.ply"))
     cloud = tmp_path / "killed.ply"
