@@ -13,8 +13,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from etmvs_cli.checks import check_depth_range, warn_far_cameras
 from etmvs_cli.errors import InputError
-from etmvs_cli.geometry.cameras import depth_range, resized_shape, scale_intrinsic, stage_projections
+from etmvs_cli.geometry.cameras import camera_centre, depth_range, resized_shape, scale_intrinsic, stage_projections
 from etmvs_cli.io.mvsnet import CamFile, PairEntry, read_cam, read_pair
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".JPG", ".PNG")
@@ -35,7 +36,7 @@ class ViewSet:
     ``images`` (V, 3, H, W) float32 in [0, 1], reference first; ``proj_matrices`` 4 arrays
     (V, 2, 4, 4), stage 1 first; ``depth_min``/``depth_max`` of the reference's plane sweep;
     ``view_ids`` (V,); ``intrinsic`` (3, 3) and ``extrinsic`` (4, 4) of the reference at the
-    network input resolution; ``cam`` the reference's cam file as read.
+    network input resolution; ``cam`` the reference's cam file as read, from ``cam_path``.
     """
 
     view_ids: list[int]
@@ -46,6 +47,7 @@ class ViewSet:
     intrinsic: np.ndarray
     extrinsic: np.ndarray
     cam: CamFile
+    cam_path: Path | None = None
 
 
 class Scene:
@@ -79,6 +81,8 @@ class Scene:
                 if not cv2.haveImageReader(str(image)):
                     raise InputError("not an image file OpenCV can read", image)
                 self.cams[view] = read_cam(self.cam_path(view))
+                check_depth_range(self.cams[view].depth_line, self.cam_path(view))
+        warn_far_cameras({v: camera_centre(c.extrinsic) for v, c in self.cams.items()}, self.root / "cams")
 
     @property
     def view_ids(self) -> list[int]:
@@ -118,7 +122,11 @@ class Scene:
         images, extrinsics, intrinsics, cams = [], [], [], []
         target: tuple[int, int] | None = None
         for view in view_ids:
-            image = read_image_rgb(self.image_path(view))
+            image_path = self.image_path(view)
+            if image_path is None:
+                raise InputError(f"the image of view {view} is gone (moved or deleted while the command ran?)",
+                                 self.root / "images" / f"{view:08d}.jpg")
+            image = read_image_rgb(image_path)
             cam = self.cams[view]
             height, width = image.shape[:2]
             if target is None:
@@ -146,4 +154,5 @@ class Scene:
             intrinsic=intrinsics[0],
             extrinsic=extrinsics[0],
             cam=cams[0],
+            cam_path=self.cam_path(ref),
         )
