@@ -30,6 +30,16 @@ def synth(
                                           help="Light and exposure change between views (radians / stops)."),
     weak_textures: float = typer.Option(0.2, "--weak-textures",
                                         help="Share of surfaces with a weak, almost uniform texture (0-1)."),
+    texture_dirs: list[str] = typer.Option([], "--texture-dir",
+                                           help="Photographs to texture surfaces with: a folder (searched "
+                                                "recursively), an image file, or 'scikit-image' for the public-"
+                                                "domain and CC0 photos scikit-image ships. Repeatable. Never use "
+                                                "images that come with ground-truth depth."),
+    photo_share: float = typer.Option(0.5, "--photo-share",
+                                      help="With --texture-dir: share of surfaces given a photographic texture "
+                                           "(crop, colour, exposure, blur, JPEG and noise changes); the rest "
+                                           "stay procedural. Views then also get lens blur and JPEG quality "
+                                           "changes."),
     depth_format: str = typer.Option("pfm", "--depth-format",
                                      help="Depth maps (mvsnet layout): pfm, npy (float32) or npy16 (float16, "
                                           "5e-4 relative precision, compresses ten times better)."),
@@ -42,7 +52,8 @@ def synth(
     height, width = parse_size(image_size, "--image-size")
     options = SynthOptions(scenes=scenes, views=views, height=height, width=width, seed=seed, rig=rig,
                            layout=layout, supersample=supersample, lighting_jitter=lighting_jitter,
-                           weak_texture_share=weak_textures,
+                           weak_texture_share=weak_textures, texture_sources=tuple(texture_dirs),
+                           photo_share=photo_share,
                            depth_format=depth_format, workers=workers, overwrite=overwrite)
     options.validate()
     started = time.monotonic()

@@ -34,6 +34,7 @@ import numpy as np
 from etmvs_cli.errors import InputError
 from etmvs_cli.io.atomic import atomic_path, write_text_atomic
 from etmvs_cli.io.mvsnet import CamFile, write_cam, write_pair, write_pfm
+from etmvs_cli.training.synth.photos import find_photos
 from etmvs_cli.training.synth.pairs import back_project, rank_sources
 from etmvs_cli.training.synth.render import Renderer, draw_lighting, surface_is_foreground
 from etmvs_cli.training.synth.rigs import Camera, dtu_rig, make_rig
@@ -69,6 +70,8 @@ class SynthOptions:
     lighting_jitter: float = 0.15
     texture_size: int = TextureStyle.size
     weak_texture_share: float = TextureStyle.weak_share
+    texture_sources: tuple[str, ...] = ()
+    photo_share: float = TextureStyle.photo_share
     depth_format: str = "pfm"
     jpeg_quality: int = 95
     workers: int = 1
@@ -87,6 +90,9 @@ class SynthOptions:
             raise InputError("--views must be at least 2")
         if not 0.0 <= self.weak_texture_share <= 1.0:
             raise InputError(f"--weak-textures must be a share in [0, 1], got {self.weak_texture_share}")
+        if not 0.0 <= self.photo_share <= 1.0:
+            raise InputError(f"--photo-share must be a share in [0, 1], got {self.photo_share}")
+        find_photos(self.texture_sources)
 
     @property
     def views_per_scene(self) -> int:
@@ -94,7 +100,8 @@ class SynthOptions:
 
     @property
     def texture_style(self) -> TextureStyle:
-        return TextureStyle(self.texture_size, self.weak_texture_share)
+        return TextureStyle(self.texture_size, self.weak_texture_share, find_photos(self.texture_sources),
+                            self.photo_share)
 
 
 @dataclass
@@ -132,6 +139,16 @@ def _depth_line(rng: np.random.Generator, depth: np.ndarray, fallback: tuple[flo
     near *= rng.uniform(0.75, 0.95)
     far *= rng.uniform(1.05, 1.3)
     return near, (far - near) / ((DTU_PLANES - 1) * DTU_INTERVAL_SCALE)
+
+
+def camera_artefacts(rng: np.random.Generator, image: np.ndarray, jpeg_quality: int) -> tuple[np.ndarray, int]:
+    """A view's lens and codec as a real capture has them: ``image`` (H, W, 3) slightly out of
+    focus a third of the time (Gaussian, sigma 0.3-1 px), and the JPEG quality to save it at,
+    between 60 and ``jpeg_quality``. Used with photographic textures only, so procedural data
+    sets keep their bytes."""
+    if rng.random() < 1 / 3:
+        image = cv2.GaussianBlur(image, (0, 0), rng.uniform(0.3, 1.0))
+    return image, int(rng.integers(min(60, jpeg_quality), jpeg_quality + 1))
 
 
 def _write_image(path: Path, image: np.ndarray, jpeg_quality: int) -> None:
@@ -177,8 +194,11 @@ def render_mvsnet_scene(out: Path, index: int, options: SynthOptions) -> SceneSu
         depth, _ = renderer.depth(camera)
         image = renderer.images(camera, [draw_lighting(rng, scene, options.lighting_jitter)], rng,
                                 options.supersample)[0]
+        quality = options.jpeg_quality
+        if options.texture_sources:
+            image, quality = camera_artefacts(rng, image, quality)
         depth_min, interval = _depth_line(rng, depth, fallback)
-        _write_image(folder / "images" / f"{view:08d}.jpg", image, options.jpeg_quality)
+        _write_image(folder / "images" / f"{view:08d}.jpg", image, quality)
         write_cam(folder / "cams" / f"{view:08d}_cam.txt",
                   CamFile(camera.extrinsic, camera.intrinsic, depth_min, interval))
         _write_depth(folder / "depth_gt", view, depth, options.depth_format)

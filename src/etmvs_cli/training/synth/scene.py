@@ -10,7 +10,8 @@ Three kinds, matching the camera rigs of :mod:`etmvs_cli.training.synth.rigs`:
   turntable or a stand seen by the ``ring`` rig.
 
 Shapes overlap and hide each other, so views see occlusions and thin structures. Each surface
-carries a texture from :func:`etmvs_cli.training.synth.textures.make_texture`, mapped in 3-D
+carries a texture from :func:`etmvs_cli.training.synth.textures.draw_texture` (procedural or cut
+from a photograph), mapped in 3-D
 (triplanar), so a point looks the same from every view up to the lighting.
 """
 
@@ -21,7 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import open3d as o3d
 
-from etmvs_cli.training.synth.textures import TextureStyle, make_texture
+from etmvs_cli.training.synth.textures import TextureStyle, draw_texture
 
 SCENE_KINDS = ("object", "room", "turntable")
 
@@ -133,7 +134,7 @@ def _surface(rng: np.random.Generator, mesh: o3d.geometry.TriangleMesh, smooth: 
         vertices=np.asarray(mesh.vertices, dtype=np.float32),
         triangles=np.asarray(mesh.triangles, dtype=np.int32),
         vertex_normals=np.asarray(mesh.vertex_normals, dtype=np.float32) if smooth else None,
-        texture=make_texture(rng, texture.size, weak_share=texture.weak_share),
+        texture=draw_texture(rng, texture),
         texture_frame=_texture_frame(rng, tile),
         specular=float(rng.uniform(0.1, 0.5)) if shiny else 0.0,
         shininess=float(rng.uniform(8.0, 64.0)),

@@ -14,14 +14,21 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from etmvs_cli.training.synth.photos import photo_texture
+
 
 @dataclass(frozen=True)
 class TextureStyle:
     """How scene textures are drawn: ``size`` pixels per side, and ``weak_share``, the share
-    of surfaces given a weak, almost uniform texture (the hard case for stereo)."""
+    of surfaces given a weak, almost uniform texture (the hard case for stereo). ``photos``
+    (image paths) and ``photo_share``: the share of surfaces textured with a crop of one of
+    those photographs (:func:`etmvs_cli.training.synth.photos.photo_texture`) instead of a
+    procedural texture."""
 
     size: int = 256
     weak_share: float = 0.2
+    photos: tuple[str, ...] = ()
+    photo_share: float = 0.5
 
 
 def pink_noise(rng: np.random.Generator, size: int, exponent: float = 1.0) -> np.ndarray:
@@ -118,3 +125,12 @@ def make_texture(rng: np.random.Generator, size: int = 256, strength: float | No
         _draw_stroke(rng, layer, _random_colour(rng, base, 0.4))
         texture = texture + strength * (layer - texture)
     return np.clip(texture, 0.02, 0.98).astype(np.float32)
+
+
+def draw_texture(rng: np.random.Generator, style: TextureStyle) -> np.ndarray:
+    """(size, size, 3) float32 albedo of one surface: a photographic texture with probability
+    ``style.photo_share`` when ``style.photos`` is not empty, else a procedural one. Without
+    photos no extra random number is drawn, so procedural data sets keep their bytes."""
+    if style.photos and rng.random() < style.photo_share:
+        return photo_texture(rng, style.photos, style.size, weak=bool(rng.random() < style.weak_share))
+    return make_texture(rng, style.size, weak_share=style.weak_share)
