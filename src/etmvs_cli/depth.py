@@ -27,6 +27,7 @@ from etmvs_cli.io.mvsnet import CamFile, write_cam, write_pfm
 from etmvs_cli.preview import depth_preview, write_image
 from etmvs_cli.scene import Scene, ViewSet
 from etmvs_cli.weights import default_weights
+from etmvs_cli.weights.record import write_weights_record
 
 NUM_PLANES = 192
 
@@ -151,6 +152,8 @@ def run_depth(
     out_dir.mkdir(parents=True, exist_ok=True)
     with atomic_path(out_dir / "pair.txt") as tmp:
         shutil.copyfile(scene.root / "pair.txt", tmp)
+    if todo:
+        write_weights_record(out_dir, resolve_weights(options.weights))
     if on_start is not None:
         on_start(len(views))
     written = []

@@ -26,7 +26,7 @@ def fuse(
         "--method", help="dynamic: dynamic-check fusion (the published DTU numbers); "
                          "pcd: fixed thresholds (see --min-views).")] = "dynamic",
     conf: Annotated[Optional[float], typer.Option(
-        "--conf", help="Keep pixels with confidence above this (default 0.55 for dynamic, 0.9 for pcd).")] = None,
+        "--conf", help="Keep pixels with confidence above this (default for dynamic: the threshold the weights that made the depth maps recommend, read from WORKSPACE/weights.json, else 0.55, the DTU preset; 0.9 for pcd).")] = None,
     views: Annotated[Optional[str], typer.Option(
         "--views", help="Comma-separated reference views to fuse (default: all of pair.txt).")] = None,
     device: Annotated[str, typer.Option("--device", help="auto, cpu or cuda.")] = "auto",

@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -36,6 +36,7 @@ from etmvs_cli.geometry.reprojection import (
 from etmvs_cli.io.atomic import atomic_path, write_text_atomic
 from etmvs_cli.io.ply import write_ply
 from etmvs_cli.threads import intra_op_threads, ordered_map
+from etmvs_cli.weights.record import workspace_fusion_conf
 
 METHODS = ("dynamic", "pcd")
 DEFAULT_CONF = {"dynamic": 0.55, "pcd": 0.9}
@@ -85,6 +86,13 @@ class FusionOptions:
 
     def confidence_threshold(self) -> float:
         return DEFAULT_CONF[self.method] if self.conf is None else float(self.conf)
+
+    def for_workspace(self, workspace: str | Path) -> FusionOptions:
+        """These options with ``conf`` settled for ``workspace``: when none is given, the dynamic
+        rule takes the threshold the weights behind its depth maps recommend (``weights.json``,
+        chosen from their calibration); weights without one keep the DTU preset."""
+        recommended = workspace_fusion_conf(workspace) if self.conf is None and self.method == "dynamic" else None
+        return self if recommended is None else replace(self, conf=recommended)
 
     def rule(self) -> ConsistencyRule:
         """The consistency rule these options describe; :class:`InputError` when they disagree."""
@@ -207,7 +215,7 @@ def fuse_workspace(
     :class:`InputError` for bad input and :class:`EmptyResultError` when no point passes; in
     both cases no PLY is written. ``progress(done, total, view_stats)`` is called after each view.
     """
-    options = options or FusionOptions()
+    options = (options or FusionOptions()).for_workspace(workspace)
     out_ply = Path(out_ply)
     started = time.perf_counter()
     mask_dir = mask_dir_for(out_ply) if options.save_masks else None
@@ -238,7 +246,7 @@ def fuse_cloud(
     mask_dir: Path | None = None,
 ) -> FusedCloud:
     """Run the consistency checks of every reference view; return the points in memory."""
-    options = options or FusionOptions()
+    options = (options or FusionOptions()).for_workspace(workspace)
     options.validate()
     rule = options.rule()
     conf = options.confidence_threshold()
