@@ -66,6 +66,13 @@ def train_command(
     log_every: int = typer.Option(20, "--log-every", help="Steps per log record (and per NaN check)."),
     val_every: int = typer.Option(0, "--val-every", help="Validate every N steps (0: at each epoch end)."),
     val_batches: int = typer.Option(25, "--val-batches", help="Batches per validation."),
+    self_supervised: list[Path] = typer.Option(
+        [], "--self-supervised",
+        help="A posed scene without depth (MVSNet layout: images/, cams/, pair.txt, as etmvs sfm writes it) to "
+             "train on with photometric, smoothness and multi-view consistency losses. Repeatable. With DATA, "
+             "each step adds one pair of its views to the supervised loss; without DATA, it is all the training."),
+    self_supervised_weight: float = typer.Option(1.0, "--self-supervised-weight",
+                                                 help="Weight of the self-supervised loss against the supervised one."),
 ) -> None:
     """Train ET-MVSNet on depth ground truth: cross entropy on every stage, Adam with warm-up and step decay."""
     from etmvs_cli.training.trainer import TrainConfig, TrainProgress, resume, train
@@ -88,17 +95,19 @@ def train_command(
                          "max_steps": max_steps, "device": device, "workers": workers, "amp": amp or None}
             result = resume(resume_dir, overrides, on_progress)
         else:
-            if data is None:
-                fail("give the training data folder (or --resume RUN_DIR)")
+            if data is None and not self_supervised:
+                fail("give the training data folder, --self-supervised scenes (or --resume RUN_DIR)")
             config = TrainConfig(
-                data=str(data), out=str(out), dataset=dataset, train_list=str(train_list) if train_list else None,
+                data=str(data) if data else None, out=str(out), dataset=dataset, train_list=str(train_list) if train_list else None,
                 val_data=str(val_data) if val_data else None, val_list=str(val_list) if val_list else None,
                 views=views, height=height, width=width, robust=robust, batch_size=batch_size,
                 epochs=15 if epochs is None else epochs, lr=lr,
                 warmup_steps=warmup_steps, milestones=tuple(parse_float_list(milestones, "--milestones")),
                 lr_decay=lr_decay, max_minutes=max_minutes, max_steps=max_steps,
                 init=str(init) if init else None, device=device, amp=amp, workers=workers, seed=seed,
-                log_every=log_every, val_every=val_every, val_batches=val_batches)
+                log_every=log_every, val_every=val_every, val_batches=val_batches,
+                self_supervised=tuple(str(p) for p in self_supervised),
+                self_supervised_weight=self_supervised_weight)
             result = train(config, on_progress)
     if not result.main_process:
         return

@@ -46,6 +46,7 @@ from etmvs_cli.training.metrics import depth_metrics, stage_range_misses
 from etmvs_cli.training.plot import plot_curves
 from etmvs_cli.training.sampler import EpochSampler
 from etmvs_cli.training.schedule import learning_rate
+from etmvs_cli.training.self_supervised import PairedViews, PosedLayout, join_pair_batch, self_supervised_loss
 
 CHECKPOINT_FORMAT = "etmvs-train-1"
 
@@ -62,10 +63,14 @@ class TrainConfig:
     process. Budget: ``max_minutes`` of training (the schedule's epochs are then spread over
     whichever ends first, the epochs or the time), ``max_steps``. ``init``: weights to start
     from (fine-tuning). ``device``: auto/cpu/cuda; ``amp``: autocast (bf16 where supported,
-    else fp16 with loss scaling); ``workers``: DataLoader processes.
+    else fp16 with loss scaling); ``workers``: DataLoader processes. ``self_supervised``:
+    posed scenes without depth (MVSNet layout) trained on with the losses of
+    :mod:`etmvs_cli.training.self_supervised`, weighted by ``self_supervised_weight``: with
+    ``data`` each step adds one pair of their views to the supervised batch's loss; with
+    ``data`` ``None`` they are the whole training set.
     """
 
-    data: str
+    data: str | None
     out: str = "runs/train"
     dataset: str = "auto"
     train_list: str | None = None
@@ -93,8 +98,12 @@ class TrainConfig:
     val_every: int = 0
     val_batches: int = 25
     save_every_minutes: float = 10.0
+    self_supervised: tuple[str, ...] = ()
+    self_supervised_weight: float = 1.0
 
     def validate(self) -> None:
+        if not self.data and not self.self_supervised:
+            raise InputError("give the training data folder, --self-supervised scenes, or both")
         if self.batch_size < 1 or self.epochs < 1 or self.log_every < 1 or self.workers < 0:
             raise InputError("--batch-size, --epochs and --log-every must be >= 1 and --workers >= 0")
         if self.lr <= 0:
@@ -109,8 +118,9 @@ class TrainConfig:
     def from_json(cls, values: dict) -> TrainConfig:
         known = {f.name for f in fields(cls)}
         values = {k: v for k, v in values.items() if k in known}
-        if "milestones" in values:
-            values["milestones"] = tuple(values["milestones"])
+        for name in ("milestones", "self_supervised"):
+            if name in values:
+                values[name] = tuple(values[name])
         return cls(**values)
 
 
@@ -194,11 +204,22 @@ def _forward(model: torch.nn.Module, batch: dict) -> list:
                  epipolar_labels=batch.get("epipolar_labels"))
 
 
+def _sample_options(config: TrainConfig, robust: bool) -> SampleOptions:
+    return SampleOptions(num_views=config.views, height=config.height, width=config.width, robust=robust,
+                         colour_jitter=0.5 if robust else 0.0, seed=config.seed)
+
+
 def _dataset(config: TrainConfig, root: str, list_file: str | None, robust: bool) -> MVSTrainingDataset:
-    layout = open_layout(config.dataset, root, list_file)
-    options = SampleOptions(num_views=config.views, height=config.height, width=config.width, robust=robust,
-                            colour_jitter=0.5 if robust else 0.0, seed=config.seed)
-    return MVSTrainingDataset(layout, options)
+    return MVSTrainingDataset(open_layout(config.dataset, root, list_file), _sample_options(config, robust))
+
+
+def _cycle(loader: DataLoader, sampler: EpochSampler):
+    """The batches of ``loader`` forever, a new epoch of ``sampler`` each pass."""
+    epoch = 0
+    while True:
+        sampler.set_epoch(epoch)
+        yield from loader
+        epoch += 1
 
 
 def _loader(dataset: MVSTrainingDataset, sampler: EpochSampler, config: TrainConfig, device: torch.device,
@@ -260,7 +281,11 @@ class _Run:
         torch.manual_seed(config.seed)
         if self.device.type == "cuda":
             torch.backends.cudnn.benchmark = True
-        self.train_set = _dataset(config, config.data, config.train_list, robust=config.robust)
+        self.posed = (PairedViews(PosedLayout(config.self_supervised), _sample_options(config, robust=False))
+                      if config.self_supervised else None)
+        self.train_set = (_dataset(config, config.data, config.train_list, robust=config.robust) if config.data
+                          else self.posed)
+        self.posed_batches = None
         self.val_set = _dataset(config, config.val_data, config.val_list, robust=False) if config.val_data else None
         self.sampler = EpochSampler(len(self.train_set), config.seed, True, self.ctx.rank, self.ctx.world)
         self.steps_per_epoch = self.sampler.per_rank // config.batch_size
@@ -363,9 +388,19 @@ class _Run:
         for group in self.optimizer.param_groups:
             group["lr"] = learning_rate(self.config.lr, self.step, self.epoch_progress(), self.config.warmup_steps,
                                         self.config.warmup_start, self.config.milestones, self.config.lr_decay)
+        if "a" in batch:  # the training set is the self-supervised pairs alone
+            batch = join_pair_batch(batch)
         with self.autocast:
             outputs = _forward(self.net, batch)
         total, per_stage = cascade_loss(outputs, batch["depth"], batch["mask"])
+        if self.posed is not None:
+            posed = batch if self.train_set is self.posed else join_pair_batch(_to_device(next(self._posed()),
+                                                                                       self.device))
+            with self.autocast:
+                posed_outputs = outputs if posed is batch else _forward(self.net, posed)
+            extra, _ = self_supervised_loss(posed_outputs, posed["images"], posed["proj_matrices"],
+                                            pairs=posed["images"].shape[0] // 2)
+            total = total + self.config.self_supervised_weight * extra
         self.optimizer.zero_grad(set_to_none=True)
         if self.scaler is not None:
             self.scaler.scale(total).backward()
@@ -383,6 +418,14 @@ class _Run:
                 metrics = depth_metrics(outputs[-1].depth.detach().float(), batch["depth"][-1], batch["mask"][-1])
             metrics.pop("valid_pixels", None)
             self.window_metrics = {**{f"range_miss_stage{s + 1}": float(m) for s, m in enumerate(misses)}, **metrics}
+
+    def _posed(self):
+        """The iterator over self-supervised pair batches (one pair each), made on first use."""
+        if self.posed_batches is None:
+            sampler = EpochSampler(len(self.posed), self.config.seed + 1, True, self.ctx.rank, self.ctx.world)
+            loader = DataLoader(self.posed, batch_size=1, sampler=sampler, num_workers=0)
+            self.posed_batches = _cycle(loader, sampler)
+        return self.posed_batches
 
     def close_window(self) -> None:
         """Check the window's losses (one host transfer), log them, keep the good weights."""
