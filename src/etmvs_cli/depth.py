@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import shutil
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -46,6 +46,7 @@ class DepthOptions:
     ndepths: tuple[int, ...] = (8, 8, 4, 4)
     depth_ratios: tuple[float, ...] = (0.5, 0.5, 0.5, 0.5)
     overwrite: bool = False
+    adapt_minutes: float = 0.0
 
     def validate(self) -> None:
         if self.num_views < 2:
@@ -58,6 +59,8 @@ class DepthOptions:
             raise InputError(f"--ndepths needs 4 values of at least 2, got {list(self.ndepths)}")
         if len(self.depth_ratios) != 4 or min(self.depth_ratios) <= 0:
             raise InputError(f"--depth-ratios needs 4 positive values, got {list(self.depth_ratios)}")
+        if self.adapt_minutes < 0:
+            raise InputError(f"--adapt must be a number of minutes, 0 or more, got {self.adapt_minutes}")
 
 
 def resolve_weights(weights: Path | None) -> Path:
@@ -148,6 +151,12 @@ def run_depth(
         raise InputError(f"--views names view(s) {missing} that pair.txt does not list", scene.root / "pair.txt")
     device = resolve_device(options.device)
     todo = [v for v in views if options.overwrite or not view_is_done(out_dir, v)]
+    if todo and options.adapt_minutes > 0:
+        from etmvs_cli.training.adapt import adapt_to_scene
+
+        adapted = adapt_to_scene(scene.root, resolve_weights(options.weights), out_dir, options.adapt_minutes,
+                                 options.device, overwrite=options.overwrite)
+        options = replace(options, weights=adapted.weights)
     model = load_model(options, device) if todo else None
     out_dir.mkdir(parents=True, exist_ok=True)
     with atomic_path(out_dir / "pair.txt") as tmp:

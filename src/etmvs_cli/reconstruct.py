@@ -48,11 +48,12 @@ class DepthStageOptions:
     num_views: int = 5
     max_width: int = 1152
     max_height: int = 864
+    adapt_minutes: float = 0.0
 
     def settings(self) -> dict:
         weights = None if self.weights is None else str(Path(self.weights).resolve())
         return {"weights": weights, "num_views": self.num_views, "max_width": self.max_width,
-                "max_height": self.max_height}
+                "max_height": self.max_height, "adapt_minutes": self.adapt_minutes}
 
 
 @dataclass
@@ -266,10 +267,12 @@ def _run_views(run: _Run) -> dict:
 
 def _run_depth(run: _Run) -> dict:
     from etmvs_cli.depth import DepthOptions, run_depth
+    from etmvs_cli.training.adapt import read_adapt_record
 
     opts = run.options.depth
     options = DepthOptions(weights=opts.weights, num_views=opts.num_views, max_width=opts.max_width,
-                           max_height=opts.max_height, device=opts.device, overwrite=run.overwrite_depth)
+                           max_height=opts.max_height, device=opts.device, overwrite=run.overwrite_depth,
+                           adapt_minutes=opts.adapt_minutes)
     state = {"done": 0, "total": None}
 
     def on_start(total: int) -> None:
@@ -282,6 +285,9 @@ def _run_depth(run: _Run) -> dict:
 
     written = run_depth(run.ws.scene_dir, run.ws.depth_dir, options, on_view=on_view, on_start=on_start)
     write_contact_sheet(run.ws.depth_dir / "preview", run.ws.contact_sheet_path)
+    adapted = read_adapt_record(run.ws.depth_dir) if opts.adapt_minutes > 0 else None
+    if adapted is not None:
+        run.summary["adapt"] = adapted | {"weights": run.ws.relative(Path(adapted["weights"]))}
     run.summary.setdefault("outputs", {}).update(depth=run.ws.relative(run.ws.depth_dir),
                                                  contact_sheet=run.ws.relative(run.ws.contact_sheet_path))
     return {"views_written": len(written), "views": state["total"]}
@@ -319,7 +325,7 @@ def _run_mesh(run: _Run) -> dict:
 
 #: Top-level summary entries and ``outputs`` entries each stage writes (dropped when it is redone).
 _SUMMARY_KEYS = {"poses": ["images", "registered", "left_out", "sparse_points"], "views": ["views"],
-                 "depth": [], "fusion": ["points"], "mesh": ["mesh"]}
+                 "depth": ["adapt"], "fusion": ["points"], "mesh": ["mesh"]}
 _OUTPUT_KEYS = {"poses": [], "views": ["scene"], "depth": ["depth", "contact_sheet"],
                 "fusion": ["cloud", "cloud_preview"],
                 "mesh": ["mesh"]}

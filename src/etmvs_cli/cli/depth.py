@@ -25,6 +25,7 @@ def depth(
     ndepths: str = typer.Option("8,8,4,4", "--ndepths", help="Depth hypotheses per cascade stage, coarsest first."),
     depth_ratios: str = typer.Option("0.5,0.5,0.5,0.5", "--depth-ratios", help="Half-width of each refined search range in hypothesis intervals of the stage before it; value i sets stage i+2's range (the authors' indexing, so the last value is unused)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Recompute views whose outputs already exist (default: skip them, so an interrupted run resumes)."),
+    adapt: float = typer.Option(0.0, "--adapt", help="First fine-tune a copy of the weights on this scene's own views for at most this many minutes (self-supervised: photometric, smoothness and multi-view consistency losses), kept as OUT/adapted.ckpt and reused on a rerun; 0: no adaptation."),
 ) -> None:
     """Estimate a depth and a confidence map for every view of an MVSNet-layout scene."""
     from etmvs_cli.depth import DepthOptions, run_depth
@@ -41,9 +42,12 @@ def depth(
         ndepths=tuple(ndepth_values),
         depth_ratios=tuple(parse_float_list(depth_ratios, "--depth-ratios")),
         overwrite=overwrite,
+        adapt_minutes=adapt,
     )
     if options.views == []:
         fail("--views: no view id given")
+    if adapt > 0:
+        console.print(f"adapting the weights to {scene} for up to {adapt:g} minutes before the depth maps")
     with progress_bar() as progress:
         task = progress.add_task("depth", total=None)
         skipped = []
