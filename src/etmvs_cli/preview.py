@@ -47,6 +47,19 @@ def depth_preview(image_rgb: np.ndarray, depth: np.ndarray, confidence: np.ndarr
     return np.concatenate([image, colorize_depth(depth), colorize_confidence(confidence)], axis=1)
 
 
+def draw_label(image_bgr: np.ndarray, text: str, origin: tuple[int, int] = (8, 24)) -> None:
+    """Write ``text`` in white on a darkened box at ``origin`` (the text's baseline start), in
+    place, so that it reads on bright skies and walls as well as on dark backgrounds."""
+    font, scale, thickness = cv2.FONT_HERSHEY_SIMPLEX, 0.7, 2
+    (width, height), baseline = cv2.getTextSize(text, font, scale, thickness)
+    x, y = origin
+    top, bottom = max(y - height - 6, 0), min(y + baseline + 4, image_bgr.shape[0])
+    left, right = max(x - 6, 0), min(x + width + 6, image_bgr.shape[1])
+    box = image_bgr[top:bottom, left:right]
+    box[:] = (box.astype(np.float32) * 0.35).astype(np.uint8)
+    cv2.putText(image_bgr, text, origin, font, scale, (255, 255, 255), thickness, cv2.LINE_AA)
+
+
 def contact_sheet(paths: Sequence[Path], columns: int = 2, tile_width: int = 960) -> np.ndarray:
     """Tile the pictures at ``paths`` into one (rows x columns) BGR image, labelled by file stem."""
     tiles = []
@@ -56,7 +69,7 @@ def contact_sheet(paths: Sequence[Path], columns: int = 2, tile_width: int = 960
             continue
         scale = tile_width / tile.shape[1]
         tile = cv2.resize(tile, (tile_width, max(1, round(tile.shape[0] * scale))), interpolation=cv2.INTER_AREA)
-        cv2.putText(tile, path.stem, (8, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.7, (255, 255, 255), 2, cv2.LINE_AA)
+        draw_label(tile, path.stem)
         tiles.append(tile)
     if not tiles:
         return np.zeros((64, tile_width, 3), dtype=np.uint8)
