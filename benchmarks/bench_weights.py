@@ -12,12 +12,22 @@ Reported: share of valid pixels within 1% (and 2%) of the true depth, mean relat
 and the ratios against the plane sweep. With ``--real DIR`` (an MVSNet-layout scene, e.g. the
 dino fixture), which has no ground-truth depth, each method's maps are also scored by
 multi-view agreement: the share of pixels whose depth reprojects through at least two of the
-first four sources within 1 pixel and 1% depth (the fusion check).
+first four sources within 1 pixel and 1% depth (the fusion check). With ``--fuse`` the
+networks' depth and confidence maps of the real scene are also fused by ``etmvs fuse``'s
+defaults (the threshold the weights' card recommends, else the DTU preset): the share of pixels
+kept, and the agreement of the kept pixels.
+
+``--texture-dir`` renders the held-out scenes with photographic textures (``etmvs synth
+--texture-dir``); every network's confidence is then also tabulated against its error on those
+views (the calibration table: share within 1 % per confidence bin), with the fusion threshold
+:func:`etmvs_cli.training.calibration.choose_threshold` picks from it.
 
     python benchmarks/bench_weights.py                       # bundled weights, 4 held-out scenes
     python benchmarks/bench_weights.py --weights runs/x/weights.ckpt --scenes 8 --size 256x320
     python benchmarks/bench_weights.py --real ../shared/reference/fixtures/scene_dino
     python benchmarks/bench_weights.py --weights new.ckpt --compare src/etmvs_cli/weights/old.ckpt
+    python benchmarks/bench_weights.py --texture-dir ../shared/data/monstree/images --size 512x640 \
+        --real ../shared/reference/fixtures/scene_dino --fuse
 """
 
 from __future__ import annotations
@@ -49,6 +59,11 @@ def _parse() -> argparse.Namespace:
     parser.add_argument("--views", type=int, default=5, help="views per depth map (reference + sources)")
     parser.add_argument("--real", type=Path, default=None, help="an MVSNet-layout scene without ground truth")
     parser.add_argument("--real-max-size", default="480x640", help="HEIGHTxWIDTH limit for --real")
+    parser.add_argument("--texture-dir", action="append", default=[],
+                        help="photographs for the held-out scenes' textures (etmvs synth --texture-dir; repeatable)")
+    parser.add_argument("--photo-share", type=float, default=0.6, help="with --texture-dir: etmvs synth --photo-share")
+    parser.add_argument("--fuse", action="store_true",
+                        help="with --real: fuse each network's maps with etmvs fuse's defaults and report what is kept")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--device", default="cpu")
     return parser.parse_args()
@@ -65,6 +80,7 @@ from etmvs_cli.device import resolve_device  # noqa: E402
 from etmvs_cli.evaluation.depth_metrics import depth_error_metrics  # noqa: E402
 from etmvs_cli.geometry.reprojection import reproject_through_sources, reprojection_errors, round_trip_cameras  # noqa: E402
 from etmvs_cli.model import ETMVSNet, load_checkpoint  # noqa: E402
+from etmvs_cli.training.calibration import CalibrationTable, choose_threshold, predict_sample  # noqa: E402
 from etmvs_cli.training.datasets import MVSNetLayout, MVSTrainingDataset, SampleOptions  # noqa: E402
 from etmvs_cli.training.synth import SynthOptions, generate  # noqa: E402
 from etmvs_cli.weights import default_weights  # noqa: E402
@@ -119,13 +135,14 @@ def plane_sweep_zncc(images: torch.Tensor, proj: torch.Tensor, depth_min: float,
     return best_depth.float()
 
 
-def network_depth(model: torch.nn.Module, sample: dict, device: torch.device) -> torch.Tensor:
-    """Final-stage depth (H, W) of the network on one sample."""
-    with torch.inference_mode():
-        outputs = model(sample["images"][None].to(device), [p[None].to(device) for p in sample["proj_matrices"]],
-                        sample["depth_min"].reshape(1).to(device), sample["depth_max"].reshape(1).to(device),
-                        epipolar_labels=[[r[None], s[None]] for r, s in sample["epipolar_labels"]])
-    return outputs[-1].depth[0].float().cpu()
+def network_depth(model: torch.nn.Module, sample: dict, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """Final-stage depth and confidence, (H, W) each, of the network on one sample."""
+    return predict_sample(model, sample, device)
+
+
+def _depth_and_confidence(result) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """A method's ``(depth, confidence or None)``: the plane sweep has no confidence."""
+    return result if isinstance(result, tuple) else (result, None)
 
 
 def _accumulate(totals: dict, name: str, metrics: dict) -> None:
@@ -148,28 +165,34 @@ def held_out(data: Path, methods: dict, device: torch.device) -> dict:
         chosen += specs[::step][: ARGS.refs_per_scene]
     totals: dict = {}
     timing: dict = {}
+    tables: dict[str, CalibrationTable] = {}
     for index in chosen:
         sample = dataset[index]
         gt, mask = sample["depth"][3], sample["mask"][3] > 0.5
         for name, method in methods.items():
             started = time.perf_counter()
-            depth = method(sample)
+            depth, confidence = _depth_and_confidence(method(sample))
             timing[name] = timing.get(name, 0.0) + time.perf_counter() - started
             _accumulate(totals, name, depth_error_metrics(depth, gt, mask))
+            if confidence is not None:
+                tables.setdefault(name, CalibrationTable()).add(confidence, depth, gt, mask)
     for name, entry in totals.items():
         for key in ("within_1pct", "within_2pct", "rel_error"):
             entry[key] /= entry["pixels"]
         entry["seconds_per_view"] = timing[name] / len(chosen)
-    return {"views": len(chosen), "methods": totals}
+    return {"views": len(chosen), "methods": totals, "calibration": tables}
 
 
-def agreement(scene_dir: Path, depth_fn, max_h: int, max_w: int, views: int) -> float:
-    """Share of pixels (over all views) consistent with >= 2 of their first 4 sources."""
+def agreement(scene_dir: Path, depth_fn, max_h: int, max_w: int, views: int,
+              fuse_with: Path | None = None) -> tuple[float, dict | None]:
+    """Share of pixels (over all views) consistent with >= 2 of their first 4 sources; with
+    ``fuse_with`` (the checkpoint behind ``depth_fn``) also what ``etmvs fuse``'s defaults keep:
+    ``{"kept", "kept_agreement", "conf"}``, else ``None``."""
     from etmvs_cli.scene import Scene
     from etmvs_cli.training.datasets.core import epipolar_labels
 
     scene = Scene(scene_dir)
-    maps, cams = {}, {}
+    maps, confidences, cams, view_sets = {}, {}, {}, {}
     for ref in scene.view_ids:
         view_set = scene.load_views(ref, views, max_width=max_w, max_height=max_h)
         height, width = view_set.images.shape[-2:]
@@ -177,9 +200,11 @@ def agreement(scene_dir: Path, depth_fn, max_h: int, max_w: int, views: int) -> 
                   "proj_matrices": [torch.from_numpy(p) for p in view_set.proj_matrices],
                   "depth_min": torch.tensor(view_set.depth_min), "depth_max": torch.tensor(view_set.depth_max),
                   "epipolar_labels": epipolar_labels(view_set.proj_matrices[0], height // 8, width // 8)}
-        maps[ref] = depth_fn(sample)
+        maps[ref], confidences[ref] = _depth_and_confidence(depth_fn(sample))
+        view_sets[ref] = view_set
         cams[ref] = (torch.from_numpy(view_set.intrinsic).double(), torch.from_numpy(view_set.extrinsic).double())
     agreeing, total = 0, 0
+    agrees = {}
     for ref, depth in maps.items():
         sources = scene.pairs[ref].sources[:4]
         height, width = depth.shape
@@ -192,9 +217,42 @@ def agreement(scene_dir: Path, depth_fn, max_h: int, max_w: int, views: int) -> 
         trip = reproject_through_sources(pixels, d, cameras, torch.stack([maps[s].double() for s in sources]))
         dist, rel = reprojection_errors(trip, pixels, d)
         good = ((dist < 1.0) & (rel < 0.01)).sum(dim=0) >= 2
+        agrees[ref] = good.reshape(height, width)
         agreeing += int(good.sum())
         total += good.numel()
-    return agreeing / max(total, 1)
+    fused = None
+    if fuse_with is not None and all(c is not None for c in confidences.values()):
+        fused = fused_share(scene, view_sets, maps, confidences, agrees, fuse_with)
+    return agreeing / max(total, 1), fused
+
+
+def fused_share(scene, view_sets: dict, maps: dict, confidences: dict, agrees: dict, checkpoint: Path) -> dict:
+    """Write the maps as the workspace ``etmvs depth`` would (weights.json included), fuse it with
+    the defaults of ``etmvs fuse`` and count the kept pixels and how many of them agree."""
+    import numpy as np
+
+    from etmvs_cli.depth import write_view_outputs
+    from etmvs_cli.fusion import FusionOptions, fuse_cloud
+    from etmvs_cli.weights.record import write_weights_record
+
+    with tempfile.TemporaryDirectory() as tmp:
+        workspace = Path(tmp)
+        (workspace / "pair.txt").write_bytes((scene.root / "pair.txt").read_bytes())
+        for ref, view_set in view_sets.items():
+            write_view_outputs(workspace, view_set, maps[ref].numpy(), confidences[ref].numpy())
+        write_weights_record(workspace, checkpoint)
+        options = FusionOptions(normals="none", save_masks=True, device="cpu").for_workspace(workspace)
+        cloud = fuse_cloud(workspace, options, mask_dir=workspace / "masks")
+        import cv2
+
+        kept = total = kept_agreeing = 0
+        for ref in maps:
+            mask = torch.from_numpy(cv2.imread(str(workspace / "masks" / f"{ref:08d}_final.png"), 0) > 0)
+            kept += int(mask.sum())
+            total += mask.numel()
+            kept_agreeing += int((mask & agrees[ref]).sum())
+    return {"kept": kept / max(total, 1), "kept_agreement": kept_agreeing / max(kept, 1),
+            "conf": options.confidence_threshold(), "points": int(cloud.num_points)}
 
 
 def main() -> int:
@@ -208,9 +266,11 @@ def main() -> int:
     torch.manual_seed(0)
     untrained = ETMVSNet().to(device).eval()
     methods = {"trained": lambda s: network_depth(trained, s, device)}
+    checkpoints = {"trained": Path(weights)}
     for other in ARGS.compare:
         model = load_checkpoint(other).to(device).eval()
         methods[other.stem] = lambda s, model=model: network_depth(model, s, device)
+        checkpoints[other.stem] = other
     methods |= {
         "untrained": lambda s: network_depth(untrained, s, device),
         "plane sweep": lambda s: plane_sweep_zncc(s["images"], s["proj_matrices"][3], float(s["depth_min"]),
@@ -226,9 +286,11 @@ def main() -> int:
             data = Path(tmp) / "held_out"
             started = time.perf_counter()
             generate(data, SynthOptions(scenes=ARGS.scenes, views=ARGS.views_per_scene, height=height, width=width,
-                                        seed=ARGS.seed, rig=ARGS.rig))
-            print(f"rendered {ARGS.scenes} held-out scenes (seed {ARGS.seed}, rig {ARGS.rig}, {height} x {width}) in "
-                  f"{time.perf_counter() - started:.1f} s")
+                                        seed=ARGS.seed, rig=ARGS.rig, texture_sources=tuple(ARGS.texture_dir),
+                                        photo_share=ARGS.photo_share))
+            textures = f", photo textures from {', '.join(ARGS.texture_dir)}" if ARGS.texture_dir else ""
+            print(f"rendered {ARGS.scenes} held-out scenes (seed {ARGS.seed}, rig {ARGS.rig}, {height} x {width}"
+                  f"{textures}) in {time.perf_counter() - started:.1f} s")
         result = held_out(data, methods, device)
     base = result["methods"].get("plane sweep")
     print(f"\nheld-out synthetic views: {result['views']} ({ARGS.views} views each)")
@@ -239,14 +301,30 @@ def main() -> int:
                   if base else "")
         print(f"{name:<16} {m['within_1pct']:>10.4f} {m['within_2pct']:>10.4f} {m['rel_error']:>13.4f} "
               f"{m['seconds_per_view']:>8.2f}" + ratios)
+    for name, table in result["calibration"].items():
+        threshold = choose_threshold(table)
+        kept, right = table.kept_above(threshold)
+        print(f"\ncalibration of {name} (held-out views): share within 1% per confidence bin")
+        print(table.format())
+        print(f"chosen threshold {threshold:.1f}: keeps {kept:.3f} of the pixels, {right:.3f} of them within 1%")
     if ARGS.real is not None:
         max_h, max_w = (int(v) for v in ARGS.real_max_size.lower().split("x"))
         print(f"\nreal scene {ARGS.real} (no ground truth): share of pixels agreeing with >= 2 of 4 sources "
-              f"(< 1 px, < 1% depth)")
+              f"(< 1 px, < 1% depth)" + ("; etmvs fuse defaults: share kept, agreement of the kept" if ARGS.fuse
+                                         else ""))
+        shares = {}
         for name, method in methods.items():
             started = time.perf_counter()
-            share = agreement(ARGS.real, method, max_h, max_w, ARGS.views)
-            print(f"{name:<16} {share:>8.4f}   ({time.perf_counter() - started:.0f} s)")
+            share, fused = agreement(ARGS.real, method, max_h, max_w, ARGS.views,
+                                     checkpoints.get(name) if ARGS.fuse else None)
+            shares[name] = share
+            kept = (f"   kept {fused['kept']:.4f} (conf > {fused['conf']:g}, {fused['points']} points), "
+                    f"agreement of kept {fused['kept_agreement']:.4f}") if fused else ""
+            print(f"{name:<16} {share:>8.4f}   ({time.perf_counter() - started:.0f} s){kept}")
+        if "plane sweep" in shares:
+            for name, share in shares.items():
+                if name != "plane sweep":
+                    print(f"{name:<16} agreement x{share / max(shares['plane sweep'], 1e-9):.2f} the plane sweep")
     return 0
 
 

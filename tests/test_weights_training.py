@@ -1,0 +1,244 @@
+"""Weights for real photos: photographic textures, calibration and the fusion threshold it
+sets, self-supervised losses on real posed photos, and adaptation to a scene."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from cli_helpers import assert_one_line_error, run_cli
+from etmvs_cli.cli import app
+from etmvs_cli.depth import DepthOptions, run_depth
+from etmvs_cli.errors import InputError
+from etmvs_cli.fusion import FusionOptions, fuse_cloud
+from etmvs_cli.model import ETMVSNet, save_checkpoint
+from etmvs_cli.preview import contact_sheet
+from etmvs_cli.scene import Scene
+from etmvs_cli.training.calibration import CalibrationTable, choose_threshold
+from etmvs_cli.training.datasets import MVSNetLayout, MVSTrainingDataset, SampleOptions
+from etmvs_cli.training.self_supervised import (
+    PairedViews,
+    PosedLayout,
+    depth_consistency_loss,
+    join_pair_batch,
+    photometric_loss,
+    self_supervised_loss,
+    smoothness_loss,
+)
+from etmvs_cli.training.synth import SynthOptions, generate
+from etmvs_cli.training.synth.photos import SCIKIT_IMAGE_PHOTOS, find_photos, photo_texture
+from etmvs_cli.training.synth.textures import TextureStyle, draw_texture, make_texture
+from etmvs_cli.training.trainer import TrainConfig, train
+from etmvs_cli.weights.record import WEIGHTS_RECORD, workspace_fusion_conf, write_weights_record
+
+
+# --- photographic textures ---------------------------------------------------------------------
+def test_photo_textures_are_crops_of_the_photos(dino_dir):
+    photos = find_photos([str(dino_dir)])
+    assert len(photos) == 16 and all(p.endswith(".png") for p in photos)
+    first = photo_texture(np.random.default_rng(3), photos, 64)
+    again = photo_texture(np.random.default_rng(3), photos, 64)
+    other = photo_texture(np.random.default_rng(4), photos, 64)
+    assert first.shape == (64, 64, 3) and first.dtype == np.float32
+    assert 0.02 <= first.min() and first.max() <= 0.98
+    np.testing.assert_array_equal(first, again)
+    assert np.abs(first - other).mean() > 0.01
+    weak = photo_texture(np.random.default_rng(3), photos, 64, weak=True)
+    assert weak.std(axis=(0, 1)).mean() < first.std(axis=(0, 1)).mean()
+
+
+def test_without_photos_the_procedural_textures_keep_their_bytes():
+    style = TextureStyle(size=32)
+    np.testing.assert_array_equal(draw_texture(np.random.default_rng(5), style),
+                                  make_texture(np.random.default_rng(5), 32, weak_share=style.weak_share))
+
+
+def test_scikit_image_source_names_only_licensed_photos_and_no_stereo_pair():
+    pytest.importorskip("skimage")
+    photos = find_photos(["scikit-image"])
+    names = {Path(p).name for p in photos}
+    assert names and names <= set(SCIKIT_IMAGE_PHOTOS)
+    assert not any("motorcycle" in n for n in names)  # the stereo pair with ground-truth disparity
+
+
+def test_synth_with_a_texture_dir_renders_and_records_it(dino_dir, tmp_path):
+    out = tmp_path / "photo"
+    generate(out, SynthOptions(scenes=1, views=2, height=64, width=64, supersample=1, seed=2,
+                               texture_sources=(str(dino_dir),), photo_share=1.0))
+    assert json.loads((out / "synth.json").read_text())["texture_sources"] == [str(dino_dir)]
+    assert cv2.imread(str(out / "scene_00000" / "images" / "00000001.jpg")).shape == (64, 64, 3)
+
+
+def test_synth_refuses_a_texture_dir_without_images(tmp_path):
+    (tmp_path / "empty").mkdir()
+    result = CliRunner().invoke(app, ["synth", str(tmp_path / "out"), "--texture-dir", str(tmp_path / "empty")])
+    assert_one_line_error(result, "empty")
+    assert not (tmp_path / "out").exists()
+
+
+# --- calibration and the fusion threshold ------------------------------------------------------
+def test_calibration_table_counts_pixels_per_confidence_bin():
+    confidence = torch.tensor([[0.05, 0.15, 0.15, 0.95]])
+    truth = torch.tensor([[10.0, 10.0, 10.0, 10.0]])
+    depth = torch.tensor([[10.5, 10.05, 10.2, 9.95]])  # errors 5 %, 0.5 %, 2 %, 0.5 %
+    table = CalibrationTable()
+    table.add(confidence, depth, truth, torch.ones_like(truth, dtype=torch.bool))
+    assert table.pixels.tolist() == [1, 2, 0, 0, 0, 0, 0, 0, 0, 1]
+    assert table.within.tolist() == [0, 1, 0, 0, 0, 0, 0, 0, 0, 1]
+    assert table.kept_above(0.1) == (0.75, 2 / 3)
+
+
+def test_threshold_is_the_lowest_edge_above_which_every_full_bin_is_mostly_right():
+    table = CalibrationTable()
+    table.pixels[:] = [1000] * 10
+    table.within[:] = [100, 200, 300, 450, 600, 550, 700, 800, 900, 950]
+    assert choose_threshold(table) == pytest.approx(0.4)
+    table.pixels[3] = 50  # a bin too small to judge does not stop the search
+    assert choose_threshold(table) == pytest.approx(0.3)
+
+
+def _checkpoint(path: Path, card: dict | None) -> Path:
+    torch.manual_seed(0)
+    save_checkpoint(path, ETMVSNet(), **({"etmvs": card} if card is not None else {}))
+    return path
+
+
+def test_fusion_takes_the_threshold_the_weights_recommend(fixtures_dir, tmp_path):
+    workspace = tmp_path / "ws"
+    shutil.copytree(fixtures_dir / "fusion_dino", workspace)
+    views = [0, 1]
+    preset = fuse_cloud(workspace, FusionOptions(device="cpu", normals="none", views=views))
+    write_weights_record(workspace, _checkpoint(tmp_path / "ours.ckpt", {"name": "ours", "fusion_conf": 0.2}))
+    assert json.loads((workspace / WEIGHTS_RECORD).read_text())["fusion_conf"] == 0.2
+    ours = fuse_cloud(workspace, FusionOptions(device="cpu", normals="none", views=views))
+    given = fuse_cloud(workspace, FusionOptions(device="cpu", normals="none", views=views, conf=0.55))
+    assert ours.num_points > preset.num_points
+    assert given.num_points == preset.num_points  # --conf still wins
+    assert FusionOptions(method="pcd").for_workspace(workspace).confidence_threshold() == 0.9
+    write_weights_record(workspace, _checkpoint(tmp_path / "authors.ckpt", None))
+    assert workspace_fusion_conf(workspace) is None  # weights without a card keep the DTU preset
+
+
+# --- self-supervised losses on real photos -----------------------------------------------------
+@pytest.fixture(scope="module")
+def rendered_views(tmp_path_factory):
+    """Two samples of a rendered scene with exact depth (the second's reference is the first's
+    best source), as the training loader builds them."""
+    root = tmp_path_factory.mktemp("exact")
+    generate(root, SynthOptions(scenes=1, views=4, height=64, width=96, supersample=1, seed=21, lighting_jitter=0.0))
+    dataset = MVSTrainingDataset(MVSNetLayout(root), SampleOptions(num_views=3, robust=False, colour_jitter=0.0))
+    first = dataset[0]
+    partner = next(i for i, spec in enumerate(dataset.specs) if spec.ref == int(first["view_ids"][1]))
+    return first, dataset[partner]
+
+
+def _exact(sample: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Images (1, V, 3, H, W), projections (1, V, 2, 4, 4) and the true depth (1, H, W), with
+    pixels without depth set to the mean depth."""
+    depth, mask = sample["depth"][3], sample["mask"][3] > 0.5
+    depth = torch.where(mask, depth, depth[mask].mean())
+    return sample["images"][None], sample["proj_matrices"][3][None], depth[None]
+
+
+def test_photometric_loss_is_lowest_at_the_true_depth(rendered_views):
+    images, proj, depth = _exact(rendered_views[0])
+    right = float(photometric_loss(images, proj, depth))
+    assert right < 0.9 * float(photometric_loss(images, proj, depth * 1.15))
+    assert right < 0.9 * float(photometric_loss(images, proj, depth / 1.15))
+
+
+def test_depth_consistency_of_two_views_is_lowest_at_the_true_depth(rendered_views):
+    _, proj_a, depth_a = _exact(rendered_views[0])
+    _, proj_b, depth_b = _exact(rendered_views[1])
+    agree = float(depth_consistency_loss(depth_a, proj_a[:, 0], depth_b, proj_b[:, 0]))
+    assert agree < 0.6 * float(depth_consistency_loss(depth_a * 1.15, proj_a[:, 0], depth_b, proj_b[:, 0]))
+
+
+def test_smoothness_is_zero_for_a_constant_depth_and_ignores_its_scale():
+    image = torch.rand(1, 3, 16, 16)
+    assert float(smoothness_loss(torch.full((1, 16, 16), 5.0), image)) == 0.0
+    ramp = torch.linspace(1, 2, 16).repeat(16, 1)[None]
+    assert float(smoothness_loss(ramp, image)) == pytest.approx(float(smoothness_loss(ramp * 100, image)), rel=1e-5)
+
+
+def _small_posed_scene(fixtures_dir: Path, root: Path, views: int = 4) -> Path:
+    """The first ``views`` views of the real dino scene (images, cams, a ring pair.txt)."""
+    source = fixtures_dir / "scene_dino"
+    (root / "images").mkdir(parents=True)
+    (root / "cams").mkdir()
+    for view in range(views):
+        shutil.copy(source / "images" / f"{view:08d}.jpg", root / "images")
+        shutil.copy(source / "cams" / f"{view:08d}_cam.txt", root / "cams")
+    lines = [str(views)]
+    for view in range(views):
+        others = [(view + k) % views for k in (1, -1, 2) if (view + k) % views != view][: views - 1]
+        lines += [str(view), f"{len(others)} " + " ".join(f"{o} 1.0" for o in others)]
+    (root / "pair.txt").write_text("\n".join(lines) + "\n")
+    return root
+
+
+def test_paired_views_give_gradients_through_the_expected_depth(fixtures_dir, tmp_path):
+    scene = _small_posed_scene(fixtures_dir, tmp_path / "scene")
+    pairs = PairedViews(PosedLayout([scene]), SampleOptions(num_views=3, height=64, width=64))
+    batch = join_pair_batch(torch.utils.data.default_collate([pairs[0]]))
+    assert batch["images"].shape == (2, 3, 3, 64, 64)
+    assert batch["view_ids"][1, 0] == batch["view_ids"][0, 1]  # b's reference is a's best source
+    torch.manual_seed(0)
+    model = ETMVSNet()
+    outputs = model(batch["images"], batch["proj_matrices"], batch["depth_min"], batch["depth_max"],
+                    epipolar_labels=batch["epipolar_labels"])
+    total, terms = self_supervised_loss(outputs, batch["images"], batch["proj_matrices"], pairs=1)
+    total.backward()
+    assert all(torch.isfinite(v) and v > 0 for v in terms.values())
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.parameters())
+
+
+@pytest.mark.slow
+def test_self_supervised_training_and_adapting_on_real_photos(fixtures_dir, tmp_path):
+    scene = _small_posed_scene(fixtures_dir, tmp_path / "scene")
+    init = _checkpoint(tmp_path / "init.ckpt", {"name": "test weights", "fusion_conf": 0.3})
+    result = train(TrainConfig(data=None, self_supervised=(str(scene),), out=str(tmp_path / "run"), init=str(init),
+                               views=3, height=64, width=64, batch_size=1, warmup_steps=0, workers=0,
+                               device="cpu", log_every=1, max_steps=2))
+    assert result.steps == 2 and np.isfinite(result.last_loss) and result.last_loss > 0
+
+    out = tmp_path / "depth"
+    options = DepthOptions(weights=init, num_views=3, max_width=128, max_height=96, device="cpu", views=[0],
+                           adapt_minutes=0.05)
+    run_depth(scene, out, options)
+    record = json.loads((out / "adapt.json").read_text())
+    assert record["steps"] >= 1 and (out / "adapted.ckpt").is_file()
+    weights = json.loads((out / WEIGHTS_RECORD).read_text())
+    assert weights["weights"] == str(out / "adapted.ckpt") and weights["fusion_conf"] == 0.3
+    stamp = (out / "adapted.ckpt").stat().st_mtime_ns
+    run_depth(scene, out, DepthOptions(**{**options.__dict__, "views": [1]}))
+    assert (out / "adapted.ckpt").stat().st_mtime_ns == stamp  # reused, not adapted again
+
+
+def test_train_needs_data_or_self_supervised_scenes(tmp_path):
+    with pytest.raises(InputError, match="self-supervised"):
+        TrainConfig(data=None, out=str(tmp_path)).validate()
+    result = run_cli("train", "--out", tmp_path / "run")
+    assert_one_line_error(result, "--self-supervised")
+
+
+def test_depth_refuses_a_negative_adapt(fixtures_dir, tmp_path):
+    result = run_cli("depth", fixtures_dir / "scene_dino", "--out", tmp_path / "d", "--adapt", "-1")
+    assert_one_line_error(result, "--adapt")
+    assert Scene(fixtures_dir / "scene_dino").view_ids  # the scene itself is untouched
+
+
+def test_contact_sheet_labels_read_on_a_bright_sky(tmp_path):
+    sky = tmp_path / "00000007.png"
+    cv2.imwrite(str(sky), np.full((120, 480, 3), 250, np.uint8))
+    sheet = contact_sheet([sky], columns=1, tile_width=480)
+    box = sheet[6:32, 4:120].astype(int)
+    assert np.median(box) < 120  # a dark box behind the label
+    assert box.max() > 200  # and the white text on it
