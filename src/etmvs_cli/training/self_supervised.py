@@ -33,17 +33,19 @@ from torch import Tensor
 from torch.utils.data import Dataset
 
 from etmvs_cli.errors import InputError
-from etmvs_cli.geometry.cameras import depth_range
 from etmvs_cli.io.mvsnet import CamFile
-from etmvs_cli.scene import Scene, read_image_rgb
+from etmvs_cli.scene import Scene
 from etmvs_cli.training.datasets.core import (
-    Layout,
     MVSTrainingDataset,
     ReferenceDepth,
     SampleOptions,
     SampleSpec,
     specs_from_pairs,
 )
+from etmvs_cli.training.datasets.mvsnet import MVSNetLayout
+
+#: The depth planes and interval scale of the test preset, as MVSNetLayout's defaults.
+NUM_PLANES, INTERVAL_SCALE = 192, 1.06
 
 #: A source error that cannot be measured (the point leaves the image) counts as this.
 UNSEEN_ERROR = 10.0
@@ -206,38 +208,28 @@ def self_supervised_loss(outputs: Sequence, images: Tensor, proj_matrices: Seque
     return total, terms
 
 
-class PosedLayout(Layout):
+class PosedLayout(MVSNetLayout):
     """Posed MVSNet-layout scenes without depth (``images/``, ``cams/``, ``pair.txt``): what
-    ``etmvs sfm`` or ``etmvs import`` write. Every reference's mask is empty."""
+    ``etmvs sfm`` or ``etmvs import`` write, each given by its folder. Every reference's mask
+    is empty; images, cameras and depth ranges are read as :class:`MVSNetLayout` reads them."""
 
     name = "posed (no depth)"
 
     def __init__(self, roots: Sequence[str | Path]):
+        self.root = Path(roots[0]) if roots else Path(".")
+        self.num_planes, self.interval_scale = NUM_PLANES, INTERVAL_SCALE
         self.scenes: dict[str, Scene] = {}
         self._specs: list[SampleSpec] = []
         for index, root in enumerate(roots):
-            scene = Scene(root)
             name = f"{index}:{Path(root).name}"
-            self.scenes[name] = scene
-            self._specs += specs_from_pairs(name, list(scene.pairs.values()))
+            self.scenes[name] = Scene(root)
+            self._specs += specs_from_pairs(name, list(self.scenes[name].pairs.values()))
         if not self._specs:
             raise InputError("--self-supervised: the scenes list no reference view with a source view")
-
-    def specs(self) -> list[SampleSpec]:
-        return list(self._specs)
-
-    def image(self, spec: SampleSpec, view: int) -> np.ndarray:
-        return read_image_rgb(self.scenes[spec.scene].image_path(view))
-
-    def camera(self, spec: SampleSpec, view: int) -> CamFile:
-        return self.scenes[spec.scene].cams[view]
 
     def reference_depth(self, spec: SampleSpec, ref_cam: CamFile) -> ReferenceDepth:
         height, width = self.image(spec, spec.ref).shape[:2]
         return ReferenceDepth(np.zeros((height, width), np.float32), np.zeros((height, width), bool))
-
-    def depth_bounds(self, spec: SampleSpec, ref_cam: CamFile) -> tuple[float, float]:
-        return depth_range(ref_cam)
 
 
 class PairedViews(Dataset):
