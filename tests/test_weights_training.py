@@ -95,12 +95,14 @@ def test_calibration_table_counts_pixels_per_confidence_bin():
     assert table.kept_above(0.1) == (0.75, 2 / 3)
 
 
-def test_threshold_is_the_lowest_edge_above_which_every_full_bin_is_mostly_right():
+def test_threshold_keeps_the_most_pixels_no_less_often_right_than_the_preset():
     table = CalibrationTable()
-    table.pixels[:] = [1000] * 10
-    table.within[:] = [100, 200, 300, 450, 600, 550, 700, 800, 900, 950]
-    assert choose_threshold(table) == pytest.approx(0.4)
-    table.pixels[3] = 50  # a bin too small to judge does not stop the search
+    table.pixels[:] = [0, 0, 1000, 1000, 1000, 1000, 1000, 1000, 1000, 1000]
+    table.within[:] = [0, 0, 100, 200, 300, 600, 700, 800, 900, 950]  # accuracy rises with confidence
+    assert choose_threshold(table) == pytest.approx(0.5)  # the preset's bin: nothing lower is as precise
+    table.within[:] = [0, 0, 800, 900, 600, 300, 600, 800, 900, 950]  # low bins as often right
+    assert choose_threshold(table) == pytest.approx(0.2)  # the first bin with pixels
+    table.pixels[2], table.within[2] = 50, 40  # a bin too small to judge is not a candidate
     assert choose_threshold(table) == pytest.approx(0.3)
 
 

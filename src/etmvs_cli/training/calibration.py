@@ -4,8 +4,8 @@ ET-MVSNet's confidence is the probability mass of the final stage around its dep
 Whether a pixel with confidence 0.4 is usually right depends on the weights, so the fusion
 threshold of one set of weights (the DTU preset, 0.55, for the authors') is no guide for
 another. A :class:`CalibrationTable` measures it on held-out views with exact depth;
-:func:`choose_threshold` picks the lowest confidence above which a kept pixel is within 1 % at
-least as often as it is not. The chosen value travels in the weights' card (``"fusion_conf"``)
+:func:`choose_threshold` picks the lowest confidence that keeps pixels at least as often
+right (within 1 %) as the DTU preset does: as many pixels as possible, no less precise. The chosen value travels in the weights' card (``"fusion_conf"``)
 and from there into every depth workspace those weights make (``weights.json``), where fusion
 reads it (:func:`etmvs_cli.weights.record.workspace_fusion_conf`).
 """
@@ -19,8 +19,8 @@ import torch
 
 #: Confidence bin edges: finer at the low end, where most pixels of real photos fall.
 BIN_EDGES = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0 + 1e-6)
-#: A bin whose within-1 % share reaches this is "more often right than not".
-DEFAULT_PRECISION = 0.5
+#: The DTU preset of the dynamic rule, the threshold a chosen one must not be less precise than.
+PRESET_THRESHOLD = 0.55
 #: Pixels fewer than this in a bin make its share too noisy to choose a threshold from.
 MIN_BIN_PIXELS = 200
 
@@ -76,16 +76,19 @@ class CalibrationTable:
         return "\n".join(lines)
 
 
-def choose_threshold(table: CalibrationTable, precision: float = DEFAULT_PRECISION) -> float:
-    """The lowest bin edge such that every bin above it that holds at least
-    :data:`MIN_BIN_PIXELS` pixels has a within-1 % share of at least ``precision``."""
-    shares, counts = table.share_within, table.pixels
-    threshold = table.edges[-2]
-    for index in range(len(counts) - 1, -1, -1):
-        if counts[index] >= MIN_BIN_PIXELS and shares[index] < precision:
-            break
-        threshold = table.edges[index]
-    return float(threshold)
+def choose_threshold(table: CalibrationTable, preset: float = PRESET_THRESHOLD) -> float:
+    """The lowest bin edge, from the first bin holding at least :data:`MIN_BIN_PIXELS` pixels
+    up, whose kept pixels (confidence above it) are within 1 % at least as often as those the
+    ``preset`` keeps (the bins from the one holding ``preset``). Weights whose confidence rises
+    with accuracy get about the preset; weights whose lower bins are as often right get a lower
+    threshold and keep more."""
+    edges = np.asarray(table.edges[:-1])
+    preset_edge = float(edges[edges <= preset + 1e-9].max())
+    _, preset_precision = table.kept_above(preset_edge)
+    for index in np.flatnonzero(table.pixels >= MIN_BIN_PIXELS):
+        if table.kept_above(float(edges[index]))[1] >= preset_precision - 1e-9:
+            return float(edges[index])
+    return preset_edge
 
 
 def calibrate(model: torch.nn.Module, samples, device: torch.device | str = "cpu") -> CalibrationTable:
