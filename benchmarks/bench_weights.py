@@ -64,6 +64,8 @@ def _parse() -> argparse.Namespace:
     parser.add_argument("--photo-share", type=float, default=0.6, help="with --texture-dir: etmvs synth --photo-share")
     parser.add_argument("--fuse", action="store_true",
                         help="with --real: fuse each network's maps with etmvs fuse's defaults and report what is kept")
+    parser.add_argument("--fuse-conf", type=float, action="append", default=[],
+                        help="with --fuse: also fuse at this confidence threshold (repeatable), e.g. a calibrated one")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--device", default="cpu")
     return parser.parse_args()
@@ -184,10 +186,10 @@ def held_out(data: Path, methods: dict, device: torch.device) -> dict:
 
 
 def agreement(scene_dir: Path, depth_fn, max_h: int, max_w: int, views: int,
-              fuse_with: Path | None = None) -> tuple[float, dict | None]:
+              fuse_with: Path | None = None, confs: tuple[float | None, ...] = (None,)) -> tuple[float, list[dict]]:
     """Share of pixels (over all views) consistent with >= 2 of their first 4 sources; with
-    ``fuse_with`` (the checkpoint behind ``depth_fn``) also what ``etmvs fuse``'s defaults keep:
-    ``{"kept", "kept_agreement", "conf"}``, else ``None``."""
+    ``fuse_with`` (the checkpoint behind ``depth_fn``) also what ``etmvs fuse`` keeps at each of
+    ``confs`` (``None``: its defaults): ``{"kept", "kept_agreement", "conf", "points"}`` each."""
     from etmvs_cli.scene import Scene
     from etmvs_cli.training.datasets.core import epipolar_labels
 
@@ -220,15 +222,17 @@ def agreement(scene_dir: Path, depth_fn, max_h: int, max_w: int, views: int,
         agrees[ref] = good.reshape(height, width)
         agreeing += int(good.sum())
         total += good.numel()
-    fused = None
+    fused = []
     if fuse_with is not None and all(c is not None for c in confidences.values()):
-        fused = fused_share(scene, view_sets, maps, confidences, agrees, fuse_with)
+        fused = [fused_share(scene, view_sets, maps, confidences, agrees, fuse_with, conf) for conf in confs]
     return agreeing / max(total, 1), fused
 
 
-def fused_share(scene, view_sets: dict, maps: dict, confidences: dict, agrees: dict, checkpoint: Path) -> dict:
-    """Write the maps as the workspace ``etmvs depth`` would (weights.json included), fuse it with
-    the defaults of ``etmvs fuse`` and count the kept pixels and how many of them agree."""
+def fused_share(scene, view_sets: dict, maps: dict, confidences: dict, agrees: dict, checkpoint: Path,
+                conf: float | None = None) -> dict:
+    """Write the maps as the workspace ``etmvs depth`` would (weights.json included), fuse it as
+    ``etmvs fuse`` does (``conf``: its --conf, ``None`` for its defaults) and count the kept
+    pixels and how many of them agree."""
     import numpy as np
 
     from etmvs_cli.depth import write_view_outputs
@@ -241,7 +245,7 @@ def fused_share(scene, view_sets: dict, maps: dict, confidences: dict, agrees: d
         for ref, view_set in view_sets.items():
             write_view_outputs(workspace, view_set, maps[ref].numpy(), confidences[ref].numpy())
         write_weights_record(workspace, checkpoint)
-        options = FusionOptions(normals="none", save_masks=True, device="cpu").for_workspace(workspace)
+        options = FusionOptions(normals="none", save_masks=True, device="cpu", conf=conf).for_workspace(workspace)
         cloud = fuse_cloud(workspace, options, mask_dir=workspace / "masks")
         import cv2
 
@@ -316,11 +320,13 @@ def main() -> int:
         for name, method in methods.items():
             started = time.perf_counter()
             share, fused = agreement(ARGS.real, method, max_h, max_w, ARGS.views,
-                                     checkpoints.get(name) if ARGS.fuse else None)
+                                     checkpoints.get(name) if ARGS.fuse else None, (None, *ARGS.fuse_conf))
             shares[name] = share
-            kept = (f"   kept {fused['kept']:.4f} (conf > {fused['conf']:g}, {fused['points']} points), "
-                    f"agreement of kept {fused['kept_agreement']:.4f}") if fused else ""
-            print(f"{name:<16} {share:>8.4f}   ({time.perf_counter() - started:.0f} s){kept}")
+            print(f"{name:<16} {share:>8.4f}   ({time.perf_counter() - started:.0f} s)")
+            for entry, conf in zip(fused, (None, *ARGS.fuse_conf)):
+                how = "etmvs fuse defaults" if conf is None else "--conf given"
+                print(f"{'':<16} {how}: conf > {entry['conf']:g} keeps {entry['kept']:.4f} of the pixels "
+                      f"({entry['points']} points), {entry['kept_agreement']:.4f} of them agreeing")
         if "plane sweep" in shares:
             for name, share in shares.items():
                 if name != "plane sweep":
