@@ -53,7 +53,7 @@ class DepthStageOptions:
     def settings(self) -> dict:
         weights = None if self.weights is None else str(Path(self.weights).resolve())
         return {"weights": weights, "num_views": self.num_views, "max_width": self.max_width,
-                "max_height": self.max_height, "adapt_minutes": self.adapt_minutes}
+                "max_height": self.max_height, **({"adapt_minutes": self.adapt_minutes} if self.adapt_minutes else {})}
 
 
 @dataclass

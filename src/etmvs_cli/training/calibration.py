@@ -5,9 +5,9 @@ Whether a pixel with confidence 0.4 is usually right depends on the weights, so 
 threshold of one set of weights (the DTU preset, 0.55, for the authors') is no guide for
 another. A :class:`CalibrationTable` measures it on held-out views with exact depth;
 :func:`choose_threshold` picks the lowest confidence that keeps pixels at least as often
-right (within 1 %) as the DTU preset does: as many pixels as possible, no less precise. The chosen value travels in the weights' card (``"fusion_conf"``)
-and from there into every depth workspace those weights make (``weights.json``), where fusion
-reads it (:func:`etmvs_cli.weights.record.workspace_fusion_conf`).
+right (within 1 %) as the DTU preset does: as many pixels as possible, no less precise. The
+chosen value travels in the weights' card (``"fusion_conf"``) and from there into every depth
+workspace those weights make (``weights.json``), where fusion reads it (:func:`etmvs_cli.weights.record.workspace_fusion_conf`).
 """
 
 from __future__ import annotations
