@@ -1,4 +1,5 @@
-"""``etmvs eval-dtu`` (the DTU benchmark metric) and ``etmvs eval-depth`` (depth-map errors)."""
+"""``etmvs eval-dtu`` (the DTU benchmark metric), ``etmvs eval-tnt`` (Tanks and Temples) and
+``etmvs eval-depth`` (depth-map errors)."""
 
 from __future__ import annotations
 
@@ -91,6 +92,42 @@ def eval_dtu(
         console.print("[yellow]warning[/]: a scan had no point to count (n/a); the mean is n/a too")
     if vis is not None:
         console.print(f"[green]written[/]: error-coloured clouds in {vis}")
+    if json_out is not None:
+        _write_json(json_out, result.as_dict())
+
+
+@app.command("eval-tnt")
+@reports_errors
+def eval_tnt(
+    recon: Path = typer.Argument(..., help="The reconstruction to evaluate (PLY point cloud), in its own frame (or in the scan's, with --no-align)."),
+    gt: Path = typer.Option(..., "--gt", help="The benchmark's folder of one scene, named after it (e.g. Ignatius/), holding X.ply, X.json (crop), X_trans.txt, X_COLMAP_SfM.log and X_mapping_reference.txt."),
+    log: Path = typer.Option(None, "--log", help="Camera trajectory of the reconstruction (.log, one camera per image of the benchmark's set, in name order). Default: RECON with .log, else cameras.log beside RECON (what etmvs reconstruct writes)."),
+    json_out: Path = typer.Option(None, "--json", help="Also write the results as JSON: precision, recall, fscore, tau, transformation, ICP passes, curves, seconds."),
+    plot: Path = typer.Option(None, "--plot", help="Where to draw the precision/recall curves (PNG). Default: PR_<scene>_@d_th_0_<tau>.png beside RECON."),
+    no_align: bool = typer.Option(False, "--no-align", help="The cloud is already in the scan's frame: no trajectory alignment, no ICP (the .log and the alignment files are not read)."),
+    tau: float = typer.Option(None, "--tau", help="Distance threshold in metres. Default: the scene's (Barn 0.01, Caterpillar 0.005, Church 0.025, Courthouse 0.025, Ignatius 0.003, Meetingroom 0.01, Truck 0.005); needed for other scenes."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the RANSAC of the trajectory alignment."),
+    workers: int = typer.Option(-1, "--workers", help="Threads for the nearest-neighbour queries (-1: all cores)."),
+) -> None:
+    """The Tanks and Temples metric (precision, recall, F-score at tau), equal to the benchmark's toolbox."""
+    from etmvs_cli.evaluation.tnt import TNTEvalOptions, evaluate_tnt
+    from etmvs_cli.evaluation.tnt_plot import plot_name, write_curves
+
+    options = TNTEvalOptions(tau=tau, align=not no_align, seed=seed, workers=workers)
+    with progress_bar() as progress:
+        task = progress.add_task("eval-tnt", total=None)
+        result = evaluate_tnt(recon, gt, log, options,
+                              on_stage=lambda stage: progress.update(task, description=f"eval-tnt: {stage}"))
+        progress.update(task, description="eval-tnt: done", total=1, completed=1)
+    table = Table(title=f"Tanks and Temples: {result.scene} (tau {result.tau:g} m)",
+                  caption="points: both clouds cropped and downsampled at tau / 2")
+    for name in ("precision", "recall", "f-score", "reconstruction\npoints", "scan\npoints", "time\n(s)"):
+        table.add_column(name, justify="right", no_wrap=True)
+    table.add_row(f"{result.precision:.4f}", f"{result.recall:.4f}", f"{result.fscore:.4f}",
+                  _count(result.num_reconstruction), _count(result.num_ground_truth), f"{result.seconds['total']:.1f}")
+    results_console.print(table)
+    plot_path = write_curves(plot or recon.parent / plot_name(result.scene, result.tau), result)
+    console.print(f"[green]written[/]: {plot_path}")
     if json_out is not None:
         _write_json(json_out, result.as_dict())
 

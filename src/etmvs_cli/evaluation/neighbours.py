@@ -39,17 +39,18 @@ def spatial_order(points: np.ndarray, cell: float = _ORDER_CELL) -> np.ndarray:
 
 
 def nearest_distances(
-    queries: np.ndarray, tree: cKDTree, max_distance: float, workers: int = -1
+    queries: np.ndarray, tree: cKDTree, max_distance: float, workers: int = -1, order_cell: float = _ORDER_CELL
 ) -> np.ndarray:
     """Euclidean distance (N,) from each of ``queries`` (N, 3) to its nearest point of ``tree``.
 
     Exact below ``max_distance``; ``inf`` where no point of the tree is closer than that (the
-    smaller ``max_distance``, the less a query far from every target costs).
+    smaller ``max_distance``, the less a query far from every target costs). ``order_cell``: the
+    edge of the cells that order the queries, in the clouds' unit (a few hundred points per cell).
     """
     distances = np.full(len(queries), np.inf)
     if len(queries) == 0 or tree.n == 0:
         return distances
-    order = spatial_order(queries)
+    order = spatial_order(queries, order_cell)
     found, _ = tree.query(queries[order], k=1, distance_upper_bound=max_distance, workers=workers)
     distances[order] = found
     return distances
