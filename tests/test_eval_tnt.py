@@ -150,6 +150,23 @@ def test_alignment_through_the_trajectory_recovers_the_frame(lattice, tmp_path):
     assert (sampled.precision, sampled.recall) == (result.precision, result.recall)
 
 
+def test_refit_alignment_is_repeatable_with_noisy_and_missing_cameras(lattice, tmp_path):
+    """Cameras jittered by 1 cm and three without a pose (identity, centre at the origin): the
+    refitted start does not depend on the RANSAC's draw, and ICP lands near the constructed counts."""
+    scene_dir, _, _, poses = lattice
+    scene = lattice_scene(lifted=False, near_outliers=False)
+    cloud, log = write_reconstruction(tmp_path, scene.reconstruction, RECON_TO_SCAN, poses, camera_noise=0.01)
+    traj = read_log(log)
+    traj.poses[[3, 17, 30]] = np.identity(4)
+    write_log(log, traj)
+    results = [evaluate_tnt(cloud, scene_dir, log, TNTEvalOptions(alignment="refit", seed=seed)) for seed in (0, 1, 2)]
+    for result in results:
+        np.testing.assert_allclose(result.transformation, results[0].transformation, atol=1e-12)
+    # a flat scene leaves ICP some sliding from a noisy start: within half a percent
+    assert results[0].precision == pytest.approx(scene.precision, abs=5e-3)
+    assert results[0].recall == pytest.approx(scene.recall, abs=5e-3)
+
+
 # --------------------------------------------------------------------------- the toolbox, side by side
 def _run_toolbox(scene_dir: Path, cloud: Path, log: Path, out_dir: Path) -> dict:
     if not (TOOLBOX / "run.py").is_file():
@@ -168,7 +185,13 @@ def _run_toolbox(scene_dir: Path, cloud: Path, log: Path, out_dir: Path) -> dict
 @pytest.mark.slow
 @pytest.mark.parametrize("kind", ["box", "lattice"])
 def test_equal_to_the_toolbox(tmp_path, kind):
-    """Perturbed, transformed reconstructions with noisy cameras: our P/R/F are the toolbox's."""
+    """Perturbed, transformed reconstructions: our P/R/F are the toolbox's.
+
+    The cameras are exact, so that every sample of the RANSAC gives the same start: with noisy
+    cameras the toolbox's RANSAC (threads racing for open3d's random numbers) may draw other
+    samples in each run, and its ICP passes, which stop after a few iterations, keep much of
+    the difference.
+    """
     if kind == "box":
         scan, recon, crop = box_scene()
         poses = ring_poses(60, 1.0, 0.5, (0.2, 0.2, 0.1))
@@ -177,7 +200,7 @@ def test_equal_to_the_toolbox(tmp_path, kind):
         scan, recon, crop = scene.scan, scene.reconstruction, scene.crop
         poses = ring_poses(40, 1.0, 0.5, (0.09, 0.09, 0.0))
     scene_dir = write_scene_dir(tmp_path, scan, crop, REFERENCE_TO_SCAN, poses)
-    cloud, log = write_reconstruction(tmp_path / "recon", recon, RECON_TO_SCAN, poses, camera_noise=0.01)
+    cloud, log = write_reconstruction(tmp_path / "recon", recon, RECON_TO_SCAN, poses)
     theirs = _run_toolbox(scene_dir, cloud, log, tmp_path / "toolbox")
     ours = evaluate_tnt(cloud, scene_dir, log)
     for name in ("precision", "recall", "fscore"):

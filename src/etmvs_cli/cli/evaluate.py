@@ -106,6 +106,7 @@ def eval_tnt(
     plot: Path = typer.Option(None, "--plot", help="Where to draw the precision/recall curves (PNG). Default: PR_<scene>_@d_th_0_<tau>.png beside RECON."),
     no_align: bool = typer.Option(False, "--no-align", help="The cloud is already in the scan's frame: no trajectory alignment, no ICP (the .log and the alignment files are not read)."),
     tau: float = typer.Option(None, "--tau", help="Distance threshold in metres. Default: the scene's (Barn 0.01, Caterpillar 0.005, Church 0.025, Courthouse 0.025, Ignatius 0.003, Meetingroom 0.01, Truck 0.005); needed for other scenes."),
+    alignment: str = typer.Option("toolbox", "--alignment", help="toolbox: start ICP where the toolbox's RANSAC on the camera centres puts it (its numbers; like the toolbox on current open3d, a run may draw another sample); refit: then a least-squares fit on all RANSAC inliers (repeatable)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the RANSAC of the trajectory alignment."),
     workers: int = typer.Option(-1, "--workers", help="Threads for the nearest-neighbour queries (-1: all cores)."),
 ) -> None:
@@ -113,7 +114,7 @@ def eval_tnt(
     from etmvs_cli.evaluation.tnt import TNTEvalOptions, evaluate_tnt
     from etmvs_cli.evaluation.tnt_plot import plot_name, write_curves
 
-    options = TNTEvalOptions(tau=tau, align=not no_align, seed=seed, workers=workers)
+    options = TNTEvalOptions(tau=tau, align=not no_align, alignment=alignment, seed=seed, workers=workers)
     with progress_bar() as progress:
         task = progress.add_task("eval-tnt", total=None)
         result = evaluate_tnt(recon, gt, log, options,

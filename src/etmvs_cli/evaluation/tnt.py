@@ -5,8 +5,12 @@ its numbers:
 
 1. Trajectory alignment: a similarity transform from the reconstruction's camera centres to the
    reference SfM's (mapped into the scan's frame by ``X_trans.txt``), by open3d's RANSAC on the
-   camera-to-camera correspondences (6 points, 0.2 inlier distance, up to 100,000 iterations,
-   seeded so that a run is repeatable).
+   camera-to-camera correspondences (6 points, 0.2 inlier distance, up to 100,000 iterations).
+   The RANSAC is seeded, but with current open3d its threads race for the random numbers, so
+   that a run can start from another sample, as the toolbox's own runs do. The ICP passes
+   below stop after a few iterations (see 2.), so the result depends on that start where the
+   cameras are noisy; ``alignment="refit"`` then fits all RANSAC inliers by least squares,
+   which is repeatable and no longer the toolbox's number.
 2. Three ICP passes (point to point, with scale) on cropped clouds: voxels of tau with a 80 tau
    threshold, voxels of tau / 2 with 20 tau, and at most 4 M points (every k-th) with 2 tau. Like
    the toolbox, which passes ``ICPConvergenceCriteria(1e-6, 20)``, a pass stops once the fitness
@@ -36,11 +40,15 @@ import numpy as np
 
 from etmvs_cli.errors import EmptyResultError, InputError
 from etmvs_cli.evaluation.neighbours import build_tree, nearest_distances
+from etmvs_cli.geometry.alignment import umeyama
 from etmvs_cli.evaluation.tnt_data import SCENE_TAU, CropVolume, TNTSceneFiles, read_alignment, read_crop_volume
 from etmvs_cli.io.trajectory import Trajectory, read_log, read_mapping_reference
 
 #: Above this many cameras a log is taken to hold every video frame, sampled by the mapping file.
 FULL_VIDEO_CAMERAS = 1600
+ALIGNMENTS = ("toolbox", "refit")
+#: Camera centres closer than this (scan units) to the reference's are inliers of the RANSAC.
+RANSAC_INLIER_DISTANCE = 0.2
 #: The third ICP pass takes every k-th cropped point so that at most this many remain.
 UNIFORM_MAX_POINTS = 4_000_000
 
@@ -49,14 +57,20 @@ UNIFORM_MAX_POINTS = 4_000_000
 class TNTEvalOptions:
     """``tau``: threshold in metres (default: the scene's, for the training scenes); ``align``:
     register through the trajectory and ICP (off for clouds already in the scan's frame);
-    ``seed``: of the RANSAC; ``workers``: threads of the KD-tree queries (-1: all cores);
-    ``plot_stretch``: the curves run to this many tau."""
+    ``alignment``: ``"toolbox"`` (the toolbox's RANSAC start) or ``"refit"`` (then a least-squares
+    fit on its inliers, see :func:`trajectory_alignment`); ``seed``: of the RANSAC; ``workers``:
+    threads of the KD-tree queries (-1: all cores); ``plot_stretch``: the curves run to this many tau."""
 
     tau: float | None = None
     align: bool = True
+    alignment: str = "toolbox"
     seed: int = 0
     workers: int = -1
     plot_stretch: int = 5
+
+    def validate(self) -> None:
+        if self.alignment not in ALIGNMENTS:
+            raise InputError(f"--alignment must be one of {', '.join(ALIGNMENTS)}, got {self.alignment!r}")
 
     def scene_tau(self, scene: str) -> float:
         if self.tau is not None:
@@ -155,9 +169,13 @@ def _crop(points: np.ndarray, volume: CropVolume, what: str) -> np.ndarray:
 
 def trajectory_alignment(
     trajectory: Trajectory, reference: Trajectory, reference_to_scan: np.ndarray,
-    mapping: Callable[[], np.ndarray], seed: int = 0, log_path: Path | None = None,
+    mapping: Callable[[], np.ndarray], seed: int = 0, log_path: Path | None = None, refit: bool = False,
 ) -> np.ndarray:
     """The 4 x 4 similarity taking the reconstruction's frame to the scan's, from camera centres.
+
+    The toolbox's open3d RANSAC (6 pairs, 0.2 inlier distance); with ``refit``, then a
+    least-squares similarity on all its inliers, which does not depend on the pairs the RANSAC
+    happened to draw.
 
     A trajectory of more than :data:`FULL_VIDEO_CAMERAS` cameras holds every video frame and is
     sampled by ``mapping()`` (0-based frame numbers); it must then match ``reference`` camera
@@ -181,10 +199,21 @@ def trajectory_alignment(
     pairs = np.repeat(np.arange(len(centers), dtype=np.int32)[:, None], 2, axis=1)
     o3d.utility.random.seed(seed)
     result = registration.registration_ransac_based_on_correspondence(
-        _cloud(centers), _cloud(reference_centers), o3d.utility.Vector2iVector(pairs), 0.2,
+        _cloud(centers), _cloud(reference_centers), o3d.utility.Vector2iVector(pairs), RANSAC_INLIER_DISTANCE,
         registration.TransformationEstimationPointToPoint(True), 6, [],
         registration.RANSACConvergenceCriteria(100_000, 0.999))
-    return np.asarray(result.transformation)
+    matrix = np.asarray(result.transformation)
+    if not refit:
+        return matrix
+    inliers = np.linalg.norm(transform_points(centers, matrix) - reference_centers, axis=1) < RANSAC_INLIER_DISTANCE
+    if inliers.sum() < 3:
+        raise EmptyResultError(f"the trajectory cannot be aligned: fewer than 3 cameras lie within "
+                               f"{RANSAC_INLIER_DISTANCE} of the reference's")
+    model = umeyama(centers[inliers], reference_centers[inliers])
+    matrix = np.identity(4)
+    matrix[:3, :3] = model.scale * model.rotation
+    matrix[:3, 3] = model.translation
+    return matrix
 
 
 def icp_pass(source: np.ndarray, target, threshold: float) -> tuple[np.ndarray, dict]:
@@ -268,6 +297,7 @@ def evaluate_tnt(
     alignment. ``keep_distances`` keeps the evaluated points and their distances in the result.
     """
     options = options or TNTEvalOptions()
+    options.validate()
     files = TNTSceneFiles.locate(scene_dir)
     tau = options.scene_tau(files.name)
     files.check_exist(options.align)
@@ -296,7 +326,8 @@ def evaluate_tnt(
     if options.align:
         on_stage("trajectory alignment")
         transformation = trajectory_alignment(trajectory, reference, reference_to_scan,
-                                              lambda: read_mapping_reference(files.mapping), options.seed, log_path)
+                                              lambda: read_mapping_reference(files.mapping), options.seed, log_path,
+                                              refit=options.alignment == "refit")
         scan_passes = [_cloud(voxel_downsample(scan, tau)), _cloud(scan_half_voxel), _cloud(uniform_downsample(scan))]
         transformation, records = refine_alignment(source, scan_passes, transformation, volume, tau, on_stage)
         del scan_passes
