@@ -180,26 +180,28 @@ def lattice_scene(size: int = 120, seed: int = 0, lifted: bool = True, near_outl
     return LatticeScene(scan, reconstruction, crop, precision, recall)
 
 
-def box_scene(points: int = 60_000, seed: int = 0) -> tuple[np.ndarray, np.ndarray, Crop]:
-    """A floor and two walls (0.4 m), scanned densely; a reconstruction sampled afresh with
-    normal noise of tau / 3, a 6 cm hole in the floor, 3 % outliers, and points outside the crop.
-    Returns ``(scan, reconstruction, crop)``; the crop is a pentagon across Z."""
+def box_scene(points: int = 60_000, seed: int = 0, side: float = 0.4) -> tuple[np.ndarray, np.ndarray, Crop]:
+    """A floor and two walls of edge ``side`` (metres), scanned densely; a reconstruction sampled
+    afresh with normal noise of tau / 3, a hole of 0.15 ``side`` in the floor, 3 % outliers, and
+    points outside the crop. Returns ``(scan, reconstruction, crop)``; the crop is a pentagon across Z."""
     rng = np.random.default_rng(seed)
+    k = side / 0.4
 
     def sample(count: int) -> np.ndarray:
-        u, v = rng.uniform(0, 0.4, (2, count))
+        u, v = rng.uniform(0, side, (2, count))
         face = rng.integers(0, 3, count)
         return np.where(face[:, None] == 0, np.column_stack([u, v, np.zeros(count)]),
                         np.where(face[:, None] == 1, np.column_stack([u, np.zeros(count), v]),
                                  np.column_stack([np.zeros(count), u, v])))
 
     scan = sample(points)
-    recon = sample(points) + rng.normal(scale=TAU / 3, size=(points, 3))
-    in_hole = (np.abs(recon[:, 0] - 0.25) < 0.03) & (np.abs(recon[:, 1] - 0.25) < 0.03) & (recon[:, 2] < 0.01)
+    recon = sample(points)
+    recon += rng.normal(scale=TAU / 3, size=(points, 3))
+    in_hole = (np.abs(recon[:, 0] - 0.25 * k) < 0.03 * k) & (np.abs(recon[:, 1] - 0.25 * k) < 0.03 * k) & (recon[:, 2] < 0.01 * k)
     recon = recon[~in_hole]
-    outliers = rng.uniform(0, 0.4, (points * 3 // 100, 3))
-    outside = sample(2000) + [0.6, 0.0, 0.0]
+    outliers = rng.uniform(0, side, (points * 3 // 100, 3))
+    outside = sample(2000) + [1.5 * side, 0.0, 0.0]
     recon = np.concatenate([recon, outliers, outside])
-    scan = np.concatenate([scan, sample(2000) + [0.6, 0.0, 0.0]])
-    polygon = np.array([[-0.01, -0.01, 0], [0.41, -0.01, 0], [0.43, 0.2, 0], [0.41, 0.41, 0], [-0.01, 0.41, 0]])
-    return scan, recon, Crop("Z", -0.02, 0.38, polygon)
+    scan = np.concatenate([scan, sample(2000) + [1.5 * side, 0.0, 0.0]])
+    polygon = k * np.array([[-0.01, -0.01, 0], [0.41, -0.01, 0], [0.43, 0.2, 0], [0.41, 0.41, 0], [-0.01, 0.41, 0]])
+    return scan, recon, Crop("Z", -0.02 * k, 0.38 * k, polygon)

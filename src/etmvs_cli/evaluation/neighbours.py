@@ -38,19 +38,29 @@ def spatial_order(points: np.ndarray, cell: float = _ORDER_CELL) -> np.ndarray:
     return np.argsort(key)
 
 
+def nearest_neighbours(
+    queries: np.ndarray, tree: cKDTree, max_distance: float, workers: int = -1, order_cell: float = _ORDER_CELL
+) -> tuple[np.ndarray, np.ndarray]:
+    """Distance (N,) and index (N,) of the nearest point of ``tree`` to each of ``queries`` (N, 3).
+
+    Exact below ``max_distance``; distance ``inf`` and index ``tree.n`` where no point of the tree
+    is closer than that (the smaller ``max_distance``, the less a query far from every target
+    costs). ``order_cell``: the edge of the cells that order the queries, in the clouds' unit (a
+    few hundred points per cell).
+    """
+    distances = np.full(len(queries), np.inf)
+    indices = np.full(len(queries), tree.n, dtype=np.int64)
+    if len(queries) == 0 or tree.n == 0:
+        return distances, indices
+    order = spatial_order(queries, order_cell)
+    found, index = tree.query(queries[order], k=1, distance_upper_bound=max_distance, workers=workers)
+    distances[order] = found
+    indices[order] = index
+    return distances, indices
+
+
 def nearest_distances(
     queries: np.ndarray, tree: cKDTree, max_distance: float, workers: int = -1, order_cell: float = _ORDER_CELL
 ) -> np.ndarray:
-    """Euclidean distance (N,) from each of ``queries`` (N, 3) to its nearest point of ``tree``.
-
-    Exact below ``max_distance``; ``inf`` where no point of the tree is closer than that (the
-    smaller ``max_distance``, the less a query far from every target costs). ``order_cell``: the
-    edge of the cells that order the queries, in the clouds' unit (a few hundred points per cell).
-    """
-    distances = np.full(len(queries), np.inf)
-    if len(queries) == 0 or tree.n == 0:
-        return distances
-    order = spatial_order(queries, order_cell)
-    found, _ = tree.query(queries[order], k=1, distance_upper_bound=max_distance, workers=workers)
-    distances[order] = found
-    return distances
+    """The distances of :func:`nearest_neighbours`: (N,), ``inf`` beyond ``max_distance``."""
+    return nearest_neighbours(queries, tree, max_distance, workers, order_cell)[0]

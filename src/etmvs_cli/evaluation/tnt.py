@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from etmvs_cli.errors import EmptyResultError, InputError
-from etmvs_cli.evaluation.neighbours import build_tree, nearest_distances
+from etmvs_cli.evaluation.neighbours import build_tree, nearest_distances, nearest_neighbours
 from etmvs_cli.geometry.alignment import umeyama
 from etmvs_cli.evaluation.tnt_data import SCENE_TAU, CropVolume, TNTSceneFiles, read_alignment, read_crop_volume
 from etmvs_cli.io.trajectory import Trajectory, read_log, read_mapping_reference
@@ -216,31 +216,63 @@ def trajectory_alignment(
     return matrix
 
 
-def icp_pass(source: np.ndarray, target, threshold: float) -> tuple[np.ndarray, dict]:
-    """One point-to-point ICP with scale from ``source`` (N, 3) onto the open3d cloud ``target``:
-    the 4 x 4 correction and ``{"fitness", "rmse"}``."""
-    from open3d.pipelines import registration
+def icp_pass(
+    source: np.ndarray, target: np.ndarray, threshold: float, workers: int = -1, max_iterations: int = 30,
+    relative_fitness: float = 1e-6, relative_rmse: float = 20.0,
+) -> tuple[np.ndarray, dict]:
+    """Point-to-point ICP with scale from ``source`` (N, 3) onto ``target`` (M, 3): the 4 x 4 correction
+    and ``{"fitness", "rmse", "iterations"}``.
 
-    result = registration.registration_icp(
-        _cloud(source), target, threshold, np.identity(4),
-        registration.TransformationEstimationPointToPoint(True),
-        registration.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=20, max_iteration=30))
-    return np.asarray(result.transformation), {"fitness": result.fitness, "rmse": result.inlier_rmse}
+    open3d's ``registration_icp`` step for step (each source point paired with its nearest
+    target point closer than ``threshold``; an Umeyama similarity on the pairs; stop once both
+    fitness and RMSE change by less than their tolerances), with the toolbox's criteria. open3d
+    finds the nearest point by collecting every target point within ``threshold`` (80 tau in
+    the first pass: thousands per query on a dense scan); a KD-tree query of the nearest
+    point alone finds the same pairs far faster.
+    """
+    tree = build_tree(target, leafsize=32)
+    cell = max(threshold / 8, 1e-9)
+
+    def pairs(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, float]:
+        distances, indices = nearest_neighbours(points, tree, threshold, workers, order_cell=cell)
+        found = np.flatnonzero(indices < tree.n)
+        fitness = len(found) / len(points)
+        rmse = float(np.sqrt(np.mean(distances[found] ** 2))) if len(found) else 0.0
+        return found, indices[found], fitness, rmse
+
+    transformation = np.identity(4)
+    moved = source
+    found, matched, fitness, rmse = pairs(moved)
+    iterations = 0
+    for iterations in range(1, max_iterations + 1):
+        if len(found) < 3:
+            break
+        model = umeyama(moved[found], target[matched])
+        update = np.identity(4)
+        update[:3, :3] = model.scale * model.rotation
+        update[:3, 3] = model.translation
+        transformation = update @ transformation
+        moved = transform_points(moved, update)
+        previous = (fitness, rmse)
+        found, matched, fitness, rmse = pairs(moved)
+        if abs(previous[0] - fitness) < relative_fitness and abs(previous[1] - rmse) < relative_rmse:
+            break
+    return transformation, {"fitness": fitness, "rmse": rmse, "iterations": iterations}
 
 
 def refine_alignment(
-    source: np.ndarray, scan_passes: list, initial: np.ndarray, volume: CropVolume, tau: float,
-    on_stage: Callable[[str], None] = lambda stage: None,
+    source: np.ndarray, scan_passes: list[np.ndarray], initial: np.ndarray, volume: CropVolume, tau: float,
+    workers: int = -1, on_stage: Callable[[str], None] = lambda stage: None,
 ) -> tuple[np.ndarray, list[dict]]:
     """The toolbox's three ICP passes; ``scan_passes`` holds the scan's cropped cloud of each pass
-    (open3d clouds: voxels of tau, voxels of tau / 2, uniform). Returns the transform and a record per pass."""
+    (voxels of tau, voxels of tau / 2, uniform). Returns the transform and a record per pass."""
     passes = [("voxel", tau, 80 * tau), ("voxel", tau / 2, 20 * tau), ("uniform", None, 2 * tau)]
     transformation, records = initial, []
     for number, ((kind, voxel, threshold), target) in enumerate(zip(passes, scan_passes), start=1):
         on_stage(f"ICP pass {number} of 3")
         moved = _crop(transform_points(source, transformation), volume, "reconstruction")
         moved = voxel_downsample(moved, voxel) if kind == "voxel" else uniform_downsample(moved)
-        correction, record = icp_pass(moved, target, threshold)
+        correction, record = icp_pass(moved, target, threshold, workers)
         transformation = correction @ transformation
         records.append({"pass": number, "downsampling": kind, "voxel": voxel, "threshold": threshold, **record})
     return transformation, records
@@ -328,8 +360,9 @@ def evaluate_tnt(
         transformation = trajectory_alignment(trajectory, reference, reference_to_scan,
                                               lambda: read_mapping_reference(files.mapping), options.seed, log_path,
                                               refit=options.alignment == "refit")
-        scan_passes = [_cloud(voxel_downsample(scan, tau)), _cloud(scan_half_voxel), _cloud(uniform_downsample(scan))]
-        transformation, records = refine_alignment(source, scan_passes, transformation, volume, tau, on_stage)
+        scan_passes = [voxel_downsample(scan, tau), scan_half_voxel, uniform_downsample(scan)]
+        transformation, records = refine_alignment(source, scan_passes, transformation, volume, tau,
+                                                   options.workers, on_stage)
         del scan_passes
         lap("alignment")
     on_stage("cropping and downsampling")
