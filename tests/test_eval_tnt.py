@@ -269,3 +269,22 @@ def test_one_line_errors(lattice, tmp_path, damage, fragments):
         args[2] = scene_dir
     assert_one_line_error(run_cli("eval-tnt", *args), *fragments)
     assert not (tmp_path / "pr.png").exists()
+
+
+# --------------------------------------------------------------------------- the trajectory beside the cloud
+def test_import_writes_the_trajectory_for_eval_tnt(dino_dir, tmp_path):
+    """``etmvs import`` writes WS/cameras.log: one camera per image in name order, each the
+    inverse of the imported world-to-camera pose (the views' cam files)."""
+    from etmvs_cli.io.mvsnet import read_cam
+
+    out = run_cli("import", dino_dir / "dinoSR_par.txt", "--workspace", tmp_path / "ws",
+                  "--bbox", "-0.061897,-0.018874,-0.057845,0.010897,0.068227,0.015495")
+    assert out.exit_code == 0, out.output
+    traj = read_log(tmp_path / "ws" / "cameras.log")
+    assert len(traj) == 16
+    np.testing.assert_array_equal(traj.metadata[:, 1], np.arange(16))
+    for view in (0, 7, 15):  # views are numbered in name order too
+        cam = read_cam(tmp_path / "ws" / "scene" / "cams" / f"{view:08d}_cam.txt", np.float64)
+        np.testing.assert_allclose(traj.poses[view] @ cam.extrinsic, np.identity(4), atol=1e-6)
+    summary = json.loads((tmp_path / "ws" / "summary.json").read_text())
+    assert summary["outputs"]["trajectory"] == "cameras.log"

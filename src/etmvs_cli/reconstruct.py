@@ -8,6 +8,7 @@ maps), ``fusion`` (one coloured point cloud) and ``mesh`` (Poisson surface). Wor
     WS/sfm/                  the structure-from-motion run (see :mod:`etmvs_cli.sfm`)
     WS/poses.npz             the posed images every later stage starts from
     WS/scene/                images/, cams/, pair.txt, views.json (MVSNet layout)
+    WS/cameras.log           the camera trajectory, Tanks and Temples' .log (``etmvs eval-tnt``)
     WS/depth/                depth_est/, confidence/, cams/, images/, preview/, pair.txt
     WS/fused.ply             the fused cloud (and fused.stats.json)
     WS/mesh.ply              the mesh
@@ -117,6 +118,7 @@ class Workspace:
     scene_dir = property(lambda self: self.root / "scene")
     depth_dir = property(lambda self: self.root / "depth")
     cloud_path = property(lambda self: self.root / "fused.ply")
+    trajectory_path = property(lambda self: self.root / "cameras.log")
     mesh_path = property(lambda self: self.root / "mesh.ply")
     contact_sheet_path = property(lambda self: self.root / "contact_sheet.png")
     cloud_preview_path = property(lambda self: self.root / "cloud_preview.png")
@@ -140,7 +142,7 @@ class Workspace:
         """What a stage writes, removed before the stage is redone from scratch."""
         return {
             "poses": [self.sfm_dir, self.poses_path, self.root / "import"],
-            "views": [self.scene_dir],
+            "views": [self.scene_dir, self.trajectory_path],
             "depth": [self.depth_dir, self.contact_sheet_path],
             "fusion": [self.cloud_path, self.cloud_path.with_suffix(".stats.json"), self.cloud_preview_path],
             "mesh": [self.mesh_path],
@@ -249,6 +251,7 @@ def _run_poses(run: _Run) -> dict:
 
 
 def _run_views(run: _Run) -> dict:
+    from etmvs_cli.io.trajectory import trajectory_from_extrinsics, write_log
     from etmvs_cli.scene_writer import write_scene
     from etmvs_cli.sparse_model import SparseModel
 
@@ -261,6 +264,9 @@ def _run_views(run: _Run) -> dict:
                           + "; ".join(f"{k} ({v})" for k, v in list(report.left_out.items())[:4]))
     run.summary.update(views=len(report.views))
     run.summary.setdefault("outputs", {})["scene"] = run.ws.relative(run.ws.scene_dir)
+    write_log(run.ws.trajectory_path, trajectory_from_extrinsics(
+        model.names, model.extrinsics, [*model.names, *run.summary.get("left_out", [])]))
+    run.summary["outputs"]["trajectory"] = run.ws.relative(run.ws.trajectory_path)
     return {"views": len(report.views), "left_out": report.left_out}
 
 
