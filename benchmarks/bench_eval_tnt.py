@@ -1,15 +1,15 @@
 """Benchmark: ``etmvs eval-tnt`` against the Tanks and Temples toolbox, on a T&T-sized pair.
 
 Usage: ``python benchmarks/bench_eval_tnt.py [--points N] [--side M] [--repeats R]``
-(default 10 M points in each cloud, a 1.2 m scene: after the tau / 2 = 1.5 mm voxels about
-2 M points remain on each side, as on Ignatius).
+(default 10 M points in each cloud on a 0.5 m scene; after the tau / 2 = 1.5 mm voxels about
+0.3 M points remain on each side).
 
 The scene is tests/tnt_scene.py's box scene (a floor and two walls, Ignatius' tau = 3 mm): the
 scan has N points, the reconstruction N fresh samples with tau / 3 noise, a hole, 3 % outliers,
 transformed into its own frame with a 60-camera trajectory. Ours (``evaluate_tnt``) and the
 toolbox (through benchmarks/tnt_toolbox_shim.py) run alternately, R times each, each in its own
-process, so that its peak resident memory is its own; every time, the P/R/F of both and the
-median of the per-pair time ratios are printed. Skips where ../shared/baseline or matplotlib
+process, so that its peak resident memory is its own; every time, the wall and CPU seconds,
+the peak memory and the P/R/F of both, then the medians of the per-pair time ratios. Skips where ../shared/baseline or matplotlib
 (which the toolbox imports) is absent.
 """
 
@@ -55,21 +55,27 @@ def run_ours_here(scene_dir: Path, cloud: Path, log: Path) -> None:
 
 
 def _child(command: list[str], tag: str) -> dict:
+    """Run one child; its result line plus its wall and CPU seconds (user + system, the figure
+    that a loaded machine disturbs least)."""
     env = {**os.environ, "PYTHONPATH": str(REPO / "src"), "MPLBACKEND": "Agg"}
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     started = time.perf_counter()
     done = subprocess.run(command, capture_output=True, text=True, env=env)
     wall = time.perf_counter() - started
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     if done.returncode != 0:
         raise SystemExit(f"{tag} failed:\n{done.stderr[-3000:]}")
     result = json.loads([s for s in done.stdout.splitlines() if s.startswith(tag)][-1].split(" ", 1)[1])
     result["process_seconds"] = round(wall, 3)
+    result["cpu_seconds"] = round(cpu, 3)
     return result
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--points", type=int, default=10_000_000, help="points in each cloud")
-    parser.add_argument("--side", type=float, default=1.2, help="edge of the scene's floor and walls (metres)")
+    parser.add_argument("--side", type=float, default=0.5, help="edge of the scene's floor and walls (metres)")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--run-ours", nargs=3, type=Path, metavar=("SCENE_DIR", "CLOUD", "LOG"), help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -98,21 +104,23 @@ def main() -> None:
         theirs_cmd = [sys.executable, str(Path(__file__).parent / "tnt_toolbox_shim.py"), str(TOOLBOX),
                       "--dataset-dir", str(scene_dir), "--traj-path", str(log), "--ply-path", str(cloud),
                       "--out-dir", str(root / "toolbox")]
-        ratios = []
+        wall_ratios, cpu_ratios = [], []
         for repeat in range(1, args.repeats + 1):
-            ours = _child(ours_cmd, "OURS_RESULT")
-            print(f"[{repeat}] ours:    {ours['seconds']:7.1f} s in the call, {ours['process_seconds']:7.1f} s process, "
-                  f"peak {ours['peak_rss_mb']:7.0f} MB; P {ours['precision']:.6f} R {ours['recall']:.6f} "
-                  f"F {ours['fscore']:.6f}; stages {ours['stages']}", flush=True)
-            theirs = _child(theirs_cmd, "TOOLBOX_RESULT")
-            print(f"[{repeat}] toolbox: {theirs['seconds']:7.1f} s in the call, {theirs['process_seconds']:7.1f} s process, "
-                  f"peak {theirs['peak_rss_mb']:7.0f} MB; P {theirs['precision']:.6f} R {theirs['recall']:.6f} "
-                  f"F {theirs['fscore']:.6f}", flush=True)
-            ratios.append(theirs["process_seconds"] / ours["process_seconds"])
-            print(f"[{repeat}] toolbox / ours (process): {ratios[-1]:.2f}x; |dF| {abs(ours['fscore'] - theirs['fscore']):.2e}",
-                  flush=True)
-        print(f"median speed-up (toolbox time / ours, per pair): {statistics.median(ratios):.2f}x over "
-              f"{', '.join(f'{r:.2f}' for r in ratios)}")
+            runs = {}
+            for name, command, tag in (("ours", ours_cmd, "OURS_RESULT"), ("toolbox", theirs_cmd, "TOOLBOX_RESULT")):
+                run = runs[name] = _child(command, tag)
+                print(f"[{repeat}] {name:7s}: {run['process_seconds']:7.1f} s wall, {run['cpu_seconds']:7.1f} s CPU, "
+                      f"peak {run['peak_rss_mb']:6.0f} MB; P {run['precision']:.6f} R {run['recall']:.6f} "
+                      f"F {run['fscore']:.6f}" + (f"; stages {run['stages']}" if "stages" in run else ""), flush=True)
+            wall_ratios.append(runs["toolbox"]["process_seconds"] / runs["ours"]["process_seconds"])
+            cpu_ratios.append(runs["toolbox"]["cpu_seconds"] / runs["ours"]["cpu_seconds"])
+            print(f"[{repeat}] toolbox / ours: {wall_ratios[-1]:.2f}x wall, {cpu_ratios[-1]:.2f}x CPU; "
+                  f"|dP| {abs(runs['ours']['precision'] - runs['toolbox']['precision']):.1e} "
+                  f"|dR| {abs(runs['ours']['recall'] - runs['toolbox']['recall']):.1e} "
+                  f"|dF| {abs(runs['ours']['fscore'] - runs['toolbox']['fscore']):.1e}", flush=True)
+        for name, ratios in (("wall", wall_ratios), ("CPU", cpu_ratios)):
+            print(f"median speed-up, {name} time (toolbox / ours, per pair): {statistics.median(ratios):.2f}x over "
+                  f"{', '.join(f'{r:.2f}' for r in ratios)}")
 
 
 if __name__ == "__main__":

@@ -25,8 +25,16 @@ def fuse(
     method: Annotated[str, typer.Option(
         "--method", help="dynamic: dynamic-check fusion (the published DTU numbers); "
                          "pcd: fixed thresholds (see --min-views).")] = "dynamic",
+    preset: Annotated[str, typer.Option(
+        "--preset", help="The authors' test settings: dtu (the defaults), tnt-intermediate or tnt-advanced "
+                         "(their Tanks and Temples scripts' per-scene confidence threshold and dynamic-check "
+                         "levels; see --scene). Options given explicitly override the preset.")] = "dtu",
+    scene: Annotated[Optional[str], typer.Option(
+        "--scene", help="Scene of a per-scene preset, e.g. Family or Auditorium (default: the name of the "
+                        "WORKSPACE folder).")] = None,
     conf: Annotated[Optional[float], typer.Option(
-        "--conf", help="Keep pixels with confidence above this (default 0.55 for dynamic, 0.9 for pcd).")] = None,
+        "--conf", help="Keep pixels with confidence above this (default 0.55 for dynamic, 0.9 for pcd; "
+                       "a Tanks and Temples preset sets its scene's).")] = None,
     views: Annotated[Optional[str], typer.Option(
         "--views", help="Comma-separated reference views to fuse (default: all of pair.txt).")] = None,
     device: Annotated[str, typer.Option("--device", help="auto, cpu or cuda.")] = "auto",
@@ -52,6 +60,7 @@ def fuse(
 ) -> None:
     """Fuse depth maps into a coloured point cloud with normals; statistics go to <out stem>.stats.json."""
     from etmvs_cli.fusion import FusionOptions
+    from etmvs_cli.fusion.fuse import preset_settings
     from etmvs_cli.fusion.mesh import MESH_SUFFIXES, MeshOptions, mesh_point_cloud
 
     if out.suffix.lower() != ".ply":
@@ -62,9 +71,11 @@ def fuse(
         raise InputError("--mesh needs normals; drop --normals none")
     mesh_options = MeshOptions(depth=mesh_depth, density_quantile=mesh_trim)
     mesh_options.validate()
-    options = FusionOptions(method=method, conf=conf, views=parse_int_list(views, "--views"), device=device,
-                            min_views=min_views, max_reproj_px=max_reproj_px, max_rel_depth=max_rel_depth,
-                            normals=normals, save_masks=save_masks, workers=workers)
+    settings = preset_settings(preset, scene or workspace.resolve().name)
+    given = {"conf": conf} if conf is not None else {}
+    options = FusionOptions(**{**settings, "method": method, **given}, views=parse_int_list(views, "--views"),
+                            device=device, min_views=min_views, max_reproj_px=max_reproj_px,
+                            max_rel_depth=max_rel_depth, normals=normals, save_masks=save_masks, workers=workers)
     options.validate()
 
     result = _fuse_with_progress(workspace, out, options)

@@ -41,6 +41,47 @@ METHODS = ("dynamic", "pcd")
 DEFAULT_CONF = {"dynamic": 0.55, "pcd": 0.9}
 NORMALS = ("open3d", "depth", "none")
 PCD_DEFAULTS = {"min_views": 5, "max_reproj_px": 0.25, "max_rel_depth": 0.001}
+
+
+def _tnt(first_level: int, conf: float, pixel_step: float, relative_step: float) -> dict:
+    """One scene's settings in the authors' Tanks and Temples scripts (``s``, ``conf``, ``dist``,
+    ``rel_diff``): levels i = 1..10 within ``i * pixel_step`` px and ``i * relative_step``, the
+    witness test from level ``first_level`` on, no reference-depth rule."""
+    return {"method": "dynamic", "conf": conf, "first_level": first_level, "pixel_step": pixel_step,
+            "relative_step": relative_step, "keep_reference_above": None}
+
+
+#: Fusion settings of the authors' test scripts, as :class:`FusionOptions` fields, by preset and
+#: scene ("*": every scene). "dtu" is the defaults (test_dtu_dypcd.py); the Tanks and Temples
+#: presets are test_dypcd_tnt_inter.py's and test_dypcd_tnt_adv.py's per-scene tables.
+PRESETS: dict[str, dict[str, dict]] = {
+    "dtu": {"*": {}},
+    "tnt-intermediate": {
+        "Family": _tnt(2, 0.35, 1 / 8, 1 / 1500), "Francis": _tnt(4, 0.4, 1 / 4, 1 / 1500),
+        "Horse": _tnt(2, 0.2, 1 / 2, 1 / 1000), "Lighthouse": _tnt(3, 0.75, 1 / 4, 1 / 1000),
+        "M60": _tnt(2, 0.4, 1 / 4, 1 / 1600), "Panther": _tnt(2, 0.3, 1 / 4, 1 / 1500),
+        "Playground": _tnt(3, 0.4, 1 / 4, 1 / 1600), "Train": _tnt(3, 0.4, 1 / 4, 1 / 1600),
+    },
+    "tnt-advanced": {
+        "Auditorium": _tnt(1, 0.1, 1 / 2, 1 / 1000), "Ballroom": _tnt(2, 0.05, 1 / 4, 1 / 1300),
+        "Courtroom": _tnt(1, 0.2, 1 / 4, 1 / 1500), "Museum": _tnt(1, 0.25, 1 / 4, 1 / 1500),
+        "Palace": _tnt(1, 0.15, 1 / 4, 1 / 1500), "Temple": _tnt(1, 0.15, 1 / 4, 1 / 1500),
+    },
+}
+
+
+def preset_settings(preset: str, scene: str | None = None) -> dict:
+    """The :class:`FusionOptions` fields of ``preset`` for ``scene``; :class:`InputError` naming
+    the scenes a per-scene preset knows."""
+    if preset not in PRESETS:
+        raise InputError(f"--preset must be one of {', '.join(PRESETS)}, got {preset!r}")
+    table = PRESETS[preset]
+    if "*" in table:
+        return dict(table["*"])
+    if scene not in table:
+        raise InputError(f"--preset {preset} has settings for the scenes {', '.join(table)}, not for "
+                         f"{scene!r}; name one with --scene")
+    return dict(table[scene])
 MAX_AUTO_WORKERS = 4  # each view in flight holds its chunk intermediates (~50 MB) and source stack
 
 
@@ -55,6 +96,9 @@ class FusionOptions:
     - ``min_views``, ``max_reproj_px``, ``max_rel_depth``: the pcd rule (5, 0.25, 0.001; the
       original MVSNet rule is 3, 1, 0.01); not used by ``dynamic``.
     - ``keep_reference_above``: dynamic only, confidence above which a pixel keeps its own depth.
+    - ``first_level``, ``pixel_step``, ``relative_step``: dynamic only, see
+      :class:`~etmvs_cli.fusion.dynamic.DynamicCheck` (1, 0.5 and None, DTU's rule; the
+      Tanks and Temples presets set them per scene, see :data:`PRESETS`).
     - ``normals``: ``"open3d"`` (plane fit to the ``normal_neighbours`` nearest fused points),
       ``"depth"`` (from each view's depth map, much faster on large scenes) or ``"none"``;
       meshing needs normals.
@@ -75,6 +119,9 @@ class FusionOptions:
     max_reproj_px: float | None = None
     max_rel_depth: float | None = None
     keep_reference_above: float | None = 0.75
+    first_level: int = 1
+    pixel_step: float = 0.5
+    relative_step: float | None = None
     normals: str = "open3d"
     normal_neighbours: int = 20
     save_masks: bool = False
@@ -98,7 +145,8 @@ class FusionOptions:
         given = [f"--{k.replace('_', '-')}" for k, v in pcd_values.items() if v is not None]
         if given:
             raise InputError(f"{', '.join(given)} only apply to --method pcd")
-        return DynamicCheck(keep_reference_above=self.keep_reference_above)
+        return DynamicCheck(keep_reference_above=self.keep_reference_above, first_level=self.first_level,
+                            pixel_step=self.pixel_step, relative_step=self.relative_step)
 
     def validate(self) -> None:
         self.rule()
