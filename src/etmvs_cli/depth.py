@@ -29,6 +29,9 @@ from etmvs_cli.scene import Scene, ViewSet
 from etmvs_cli.weights import default_weights
 
 NUM_PLANES = 192
+#: final: the last stage's probability (DTU); product: the product of the four stages'
+#: (the authors' Tanks and Temples scripts, except on Lighthouse)
+CONFIDENCES = ("final", "product")
 
 
 @dataclass
@@ -45,6 +48,7 @@ class DepthOptions:
     ndepths: tuple[int, ...] = (8, 8, 4, 4)
     depth_ratios: tuple[float, ...] = (0.5, 0.5, 0.5, 0.5)
     overwrite: bool = False
+    confidence: str = "final"
 
     def validate(self) -> None:
         if self.num_views < 2:
@@ -57,6 +61,8 @@ class DepthOptions:
             raise InputError(f"--ndepths needs 4 values of at least 2, got {list(self.ndepths)}")
         if len(self.depth_ratios) != 4 or min(self.depth_ratios) <= 0:
             raise InputError(f"--depth-ratios needs 4 positive values, got {list(self.depth_ratios)}")
+        if self.confidence not in CONFIDENCES:
+            raise InputError(f"--confidence must be one of {', '.join(CONFIDENCES)}, got {self.confidence!r}")
 
 
 def resolve_weights(weights: Path | None) -> Path:
@@ -98,14 +104,20 @@ def load_model(options: DepthOptions, device: torch.device) -> torch.nn.Module:
     return model.to(device).eval()
 
 
-def predict(model: torch.nn.Module, views: ViewSet, device: torch.device) -> tuple[np.ndarray, np.ndarray]:
-    """Final-stage ``(depth, confidence)``, both (H, W) float32, for one view set."""
+def predict(
+    model: torch.nn.Module, views: ViewSet, device: torch.device, confidence: str = "final"
+) -> tuple[np.ndarray, np.ndarray]:
+    """Final-stage ``(depth, confidence)``, both (H, W) float32, for one view set; ``confidence``
+    "product" multiplies the four stages' confidences (each at the input resolution)."""
     images = torch.from_numpy(views.images).unsqueeze(0).to(device)
     projections = [torch.from_numpy(p).unsqueeze(0).to(device) for p in views.proj_matrices]
     depth_min = torch.tensor([views.depth_min], dtype=torch.float32, device=device)
     depth_max = torch.tensor([views.depth_max], dtype=torch.float32, device=device)
     with torch.inference_mode():
-        final = model(images, projections, depth_min, depth_max)[-1]
+        stages = model(images, projections, depth_min, depth_max)
+    final = stages[-1]
+    if confidence == "product":
+        return final.depth[0].cpu().numpy(), torch.stack([s.confidence[0] for s in stages]).prod(0).cpu().numpy()
     return final.depth[0].cpu().numpy(), final.confidence[0].cpu().numpy()
 
 
@@ -162,7 +174,7 @@ def run_depth(
         view_set = scene.load_views(
             view, options.num_views, options.max_width, options.max_height, NUM_PLANES, options.interval_scale
         )
-        depth, confidence = predict(model, view_set, device)
+        depth, confidence = predict(model, view_set, device, options.confidence)
         write_view_outputs(out_dir, view_set, depth, confidence)
         written.append(view)
         if on_view is not None:

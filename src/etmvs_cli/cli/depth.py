@@ -24,6 +24,7 @@ def depth(
     interval_scale: float = typer.Option(1.06, "--interval-scale", help="Factor on the cam file's depth interval (the DTU preset uses 1.06)."),
     ndepths: str = typer.Option("8,8,4,4", "--ndepths", help="Depth hypotheses per cascade stage, coarsest first."),
     depth_ratios: str = typer.Option("0.5,0.5,0.5,0.5", "--depth-ratios", help="Half-width of each refined search range in hypothesis intervals of the stage before it; value i sets stage i+2's range (the authors' indexing, so the last value is unused)."),
+    confidence: str = typer.Option("final", "--confidence", help="final: the last stage's probability (DTU); product: the product of the four stages' (the authors' Tanks and Temples scripts, Lighthouse excepted)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Recompute views whose outputs already exist (default: skip them, so an interrupted run resumes)."),
 ) -> None:
     """Estimate a depth and a confidence map for every view of an MVSNet-layout scene."""
@@ -41,6 +42,7 @@ def depth(
         ndepths=tuple(ndepth_values),
         depth_ratios=tuple(parse_float_list(depth_ratios, "--depth-ratios")),
         overwrite=overwrite,
+        confidence=confidence,
     )
     if options.views == []:
         fail("--views: no view id given")

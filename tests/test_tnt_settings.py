@@ -1,4 +1,5 @@
-"""``etmvs fuse --preset``: the Tanks and Temples settings of the authors' test scripts."""
+"""The Tanks and Temples settings of the authors' test scripts: ``etmvs fuse --preset`` and
+``etmvs depth --confidence product``."""
 
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ from conftest import SHARED
 from etmvs_cli.fusion import FusionOptions
 from etmvs_cli.fusion.dynamic import DynamicCheck
 from etmvs_cli.fusion.fuse import PRESETS, fuse_cloud, preset_settings
+from etmvs_cli.io.mvsnet import read_pfm
 from etmvs_cli.io.ply import read_ply
 
 AUTHORS = SHARED / "baseline" / "ETMVSNet"
@@ -91,3 +93,22 @@ def test_preset_fuses_what_the_authors_script_fuses(fixtures_dir, tmp_path, scri
     assert abs(len(points) - len(theirs)) <= 0.002 * len(theirs)
     assert (cKDTree(theirs).query(points, distance_upper_bound=1e-5)[0] < 1e-5).mean() >= 0.999
     assert (cKDTree(points).query(theirs, distance_upper_bound=1e-5)[0] < 1e-5).mean() >= 0.999
+
+
+@pytest.mark.slow
+def test_depth_confidence_product_is_the_scripts_product(fixtures_dir, tmp_path):
+    """``--confidence product`` writes the product of the four stages' confidences, as the T&T
+    scripts save it; the reference is the authors' model's own stage outputs."""
+    out = tmp_path / "out"
+    result = run_cli("depth", fixtures_dir / "scene_dino", "--out", out, "--weights",
+                     fixtures_dir / "model_dino_trained" / "model.ckpt", "--num-views", "5", "--max-width", "576",
+                     "--max-height", "448", "--views", "0", "--confidence", "product")
+    assert result.exit_code == 0, result.output
+    io = np.load(fixtures_dir / "model_dino_trained" / "io.npz")
+    expected = np.prod([io[f"stage{s}_photometric_confidence"] for s in range(1, 5)], axis=0)
+    confidence = read_pfm(out / "confidence" / "00000000.pfm")
+    assert confidence.shape == expected.shape
+    assert (np.abs(confidence - expected) <= 1e-3).mean() >= 0.995
+    assert (expected < io["stage4_photometric_confidence"] - 0.05).mean() > 0.05  # the product differs
+    bad = run_cli("depth", fixtures_dir / "scene_dino", "--out", tmp_path / "o2", "--confidence", "mean")
+    assert_one_line_error(bad, "--confidence must be one of", "product")
