@@ -18,7 +18,7 @@ from conftest import REPO_ROOT, SHARED
 from etmvs_cli.errors import InputError
 from etmvs_cli.evaluation.tnt import TNTEvalOptions, evaluate_tnt
 from etmvs_cli.evaluation.tnt_data import read_crop_volume, write_crop_volume
-from etmvs_cli.io.ply import write_ply
+from etmvs_cli.io.ply import read_ply, write_ply
 from etmvs_cli.io.trajectory import read_log, read_mapping_reference, trajectory_from_extrinsics, write_log
 from tnt_scene import (
     SCENE,
@@ -214,8 +214,14 @@ def test_equal_to_the_toolbox(tmp_path, kind):
 def test_command_writes_table_json_and_curves(lattice, tmp_path):
     scene_dir, cloud, scene, _ = lattice
     out = run_cli("eval-tnt", cloud, "--gt", scene_dir, "--no-align", "--json", tmp_path / "r.json",
-                  "--plot", tmp_path / "pr.png")
+                  "--plot", tmp_path / "pr.png", "--vis", tmp_path / "vis")
     assert out.exit_code == 0, out.output
+    recall_cloud = read_ply(tmp_path / "vis" / f"{SCENE}.recall.ply")
+    assert len(recall_cloud["points"]) == 120 * 120
+    colours = read_ply(tmp_path / "vis" / f"{SCENE}.precision.ply")["colors"]
+    white, black = (colours == 255).all(axis=1), (colours == [11, 0, 0]).all(axis=1)
+    assert white.sum() > 5000  # the columns on the scan
+    assert black.sum() == 200  # the outliers, 5 tau and 0.3 m above it
     assert f"{scene.fscore:.4f}" in out.output
     content = json.loads((tmp_path / "r.json").read_text())
     assert content["precision"] == pytest.approx(scene.precision) and content["scene"] == SCENE
@@ -244,7 +250,7 @@ def _scene_copy(scene_dir: Path, root: Path) -> Path:
     ("unknown_scene", ["Sculpture", "--tau"]),
 ])
 def test_one_line_errors(lattice, tmp_path, damage, fragments):
-    scene_dir, cloud, scene, poses = lattice
+    scene_dir, _, scene, poses = lattice
     scene_dir = _scene_copy(scene_dir, tmp_path / "gt")
     recon, log = write_reconstruction(tmp_path / "recon", scene.reconstruction[:5000], RECON_TO_SCAN, poses)
     args = [recon, "--gt", scene_dir, "--plot", tmp_path / "pr.png"]

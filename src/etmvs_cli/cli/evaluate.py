@@ -104,6 +104,7 @@ def eval_tnt(
     log: Path = typer.Option(None, "--log", help="Camera trajectory of the reconstruction (.log, one camera per image of the benchmark's set, in name order). Default: RECON with .log, else cameras.log beside RECON (what etmvs reconstruct writes)."),
     json_out: Path = typer.Option(None, "--json", help="Also write the results as JSON: precision, recall, fscore, tau, transformation, ICP passes, curves, seconds."),
     plot: Path = typer.Option(None, "--plot", help="Where to draw the precision/recall curves (PNG). Default: PR_<scene>_@d_th_0_<tau>.png beside RECON."),
+    vis: Path = typer.Option(None, "--vis", help="Folder for the error-coloured clouds <scene>.precision.ply (the evaluated reconstruction) and <scene>.recall.ply (the scan), white at distance 0 to black at 3 tau, as the toolbox writes them."),
     no_align: bool = typer.Option(False, "--no-align", help="The cloud is already in the scan's frame: no trajectory alignment, no ICP (the .log and the alignment files are not read)."),
     tau: float = typer.Option(None, "--tau", help="Distance threshold in metres. Default: the scene's (Barn 0.01, Caterpillar 0.005, Church 0.025, Courthouse 0.025, Ignatius 0.003, Meetingroom 0.01, Truck 0.005); needed for other scenes."),
     alignment: str = typer.Option("toolbox", "--alignment", help="toolbox: start ICP where the toolbox's RANSAC on the camera centres puts it (its numbers; like the toolbox on current open3d, a run may draw another sample); refit: then a least-squares fit on all RANSAC inliers (repeatable)."),
@@ -112,12 +113,12 @@ def eval_tnt(
 ) -> None:
     """The Tanks and Temples metric (precision, recall, F-score at tau), equal to the benchmark's toolbox."""
     from etmvs_cli.evaluation.tnt import TNTEvalOptions, evaluate_tnt
-    from etmvs_cli.evaluation.tnt_plot import plot_name, write_curves
+    from etmvs_cli.evaluation.tnt_plot import plot_name, write_curves, write_error_clouds
 
     options = TNTEvalOptions(tau=tau, align=not no_align, alignment=alignment, seed=seed, workers=workers)
     with progress_bar() as progress:
         task = progress.add_task("eval-tnt", total=None)
-        result = evaluate_tnt(recon, gt, log, options,
+        result = evaluate_tnt(recon, gt, log, options, keep_distances=vis is not None,
                               on_stage=lambda stage: progress.update(task, description=f"eval-tnt: {stage}"))
         progress.update(task, description="eval-tnt: done", total=1, completed=1)
     table = Table(title=f"Tanks and Temples: {result.scene} (tau {result.tau:g} m)",
@@ -129,6 +130,9 @@ def eval_tnt(
     results_console.print(table)
     plot_path = write_curves(plot or recon.parent / plot_name(result.scene, result.tau), result)
     console.print(f"[green]written[/]: {plot_path}")
+    if vis is not None:
+        precision_cloud, recall_cloud = write_error_clouds(vis, result)
+        console.print(f"[green]written[/]: {precision_cloud}, {recall_cloud}")
     if json_out is not None:
         _write_json(json_out, result.as_dict())
 

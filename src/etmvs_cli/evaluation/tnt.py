@@ -40,8 +40,8 @@ import numpy as np
 
 from etmvs_cli.errors import EmptyResultError, InputError
 from etmvs_cli.evaluation.neighbours import build_tree, nearest_distances, nearest_neighbours
-from etmvs_cli.geometry.alignment import umeyama
 from etmvs_cli.evaluation.tnt_data import SCENE_TAU, CropVolume, TNTSceneFiles, read_alignment, read_crop_volume
+from etmvs_cli.geometry.alignment import umeyama
 from etmvs_cli.io.trajectory import Trajectory, read_log, read_mapping_reference
 
 #: Above this many cameras a log is taken to hold every video frame, sampled by the mapping file.

@@ -1,7 +1,11 @@
-"""The precision and recall curves of a Tanks and Temples evaluation, as a PNG drawn with OpenCV.
+"""Pictures of a Tanks and Temples evaluation: the precision and recall curves, as a PNG drawn
+with OpenCV, and the error-coloured clouds.
 
-The same plot as the toolbox's ``PR_<scene>_@d_th_0_<tau>.pdf``: the share of points (%) closer
-than each distance, from 0 to 5 tau, precision in red, recall in blue, tau dashed.
+The curves are the toolbox's ``PR_<scene>_@d_th_0_<tau>.pdf``: the share of points (%) closer
+than each distance, from 0 to 5 tau, precision in red, recall in blue, tau dashed. The clouds
+are its ``<scene>.precision.ply`` and ``<scene>.recall.ply``: the evaluated points coloured by
+their distance to the other cloud with matplotlib's ``hot_r`` (white at 0, through yellow and
+red, to black at 3 tau and beyond).
 """
 
 from __future__ import annotations
@@ -12,6 +16,7 @@ import cv2
 import numpy as np
 
 from etmvs_cli.io.atomic import atomic_path
+from etmvs_cli.io.ply import write_ply
 
 RED, BLUE, BLACK, GREY = (40, 40, 220), (200, 80, 30), (0, 0, 0), (225, 225, 225)
 _FONT = cv2.FONT_HERSHEY_SIMPLEX
@@ -67,3 +72,22 @@ def write_curves(path: str | Path, result) -> Path:
         if not cv2.imwrite(str(tmp), draw_curves(result)):
             raise OSError(f"cannot write {path}")
     return path
+
+
+def hot_r(values: np.ndarray) -> np.ndarray:
+    """matplotlib's ``hot_r`` colour map: (N,) values in [0, 1] -> (N, 3) uint8 RGB."""
+    x = 1.0 - np.clip(values, 0.0, 1.0)[:, None]
+    rgb = np.clip((x - [0.0, 0.365079, 0.746032]) / [0.365079, 0.380953, 0.253968], 0.0, 1.0)
+    rgb[:, 0] = 0.0416 + (1 - 0.0416) * rgb[:, 0]  # red starts from 0.0416 at the black end
+    return np.round(rgb * 255).astype(np.uint8)
+
+
+def write_error_clouds(vis_dir: str | Path, result) -> tuple[Path, Path]:
+    """``<scene>.precision.ply`` and ``<scene>.recall.ply`` in ``vis_dir`` for a result evaluated
+    with ``keep_distances``; returns their paths."""
+    vis_dir = Path(vis_dir)
+    paths = (vis_dir / f"{result.scene}.precision.ply", vis_dir / f"{result.scene}.recall.ply")
+    for path, points, distances in ((paths[0], result.reconstruction_points, result.reconstruction_distances),
+                                    (paths[1], result.ground_truth_points, result.ground_truth_distances)):
+        write_ply(path, points, hot_r(distances / (3 * result.tau)))
+    return paths
