@@ -13,13 +13,14 @@ from scipy.spatial import cKDTree
 _ORDER_CELL = 2.0
 
 
-def build_tree(points: np.ndarray, leafsize: int = 16) -> cKDTree:
-    """A KD-tree over ``points`` (N, 3); sliding-midpoint splits, which build fastest.
+def build_tree(points: np.ndarray, leafsize: int = 16, balanced: bool = False) -> cKDTree:
+    """A KD-tree over ``points`` (N, 3); sliding-midpoint splits, which build fastest, unless
+    ``balanced`` (median splits and boxes shrunk to the points, for many far queries).
 
     Small leaves suit searches of a small radius (the thinning); leaves of about 64 points make
     nearest-neighbour searches from far away (outliers, holes) visit fewer boxes.
     """
-    return cKDTree(points, leafsize=leafsize, balanced_tree=False, compact_nodes=False)
+    return cKDTree(points, leafsize=leafsize, balanced_tree=balanced, compact_nodes=balanced)
 
 
 def spatial_order(points: np.ndarray, cell: float = _ORDER_CELL) -> np.ndarray:

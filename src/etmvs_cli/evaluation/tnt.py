@@ -218,7 +218,7 @@ def trajectory_alignment(
 
 def icp_pass(
     source: np.ndarray, target: np.ndarray, threshold: float, workers: int = -1, max_iterations: int = 30,
-    relative_fitness: float = 1e-6, relative_rmse: float = 20.0,
+    relative_fitness: float = 1e-6, relative_rmse: float = 20.0, leafsize: int = 32,
 ) -> tuple[np.ndarray, dict]:
     """Point-to-point ICP with scale from ``source`` (N, 3) onto ``target`` (M, 3): the 4 x 4 correction
     and ``{"fitness", "rmse", "iterations"}``.
@@ -229,7 +229,7 @@ def icp_pass(
     the same transformation to about 1e-14; on scipy's KD-tree with NumPy around it, a quarter
     to a third of open3d's CPU time per pass (600 k points on two cores).
     """
-    tree = build_tree(target, leafsize=32)
+    tree = build_tree(target, leafsize=leafsize, balanced=leafsize > 32)
     cell = max(threshold / 8, 1e-9)
 
     def pairs(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, float]:
@@ -265,13 +265,15 @@ def refine_alignment(
 ) -> tuple[np.ndarray, list[dict]]:
     """The toolbox's three ICP passes; ``scan_passes`` holds the scan's cropped cloud of each pass
     (voxels of tau, voxels of tau / 2, uniform). Returns the transform and a record per pass."""
-    passes = [("voxel", tau, 80 * tau), ("voxel", tau / 2, 20 * tau), ("uniform", None, 2 * tau)]
+    # at 80 and 20 tau, outliers far from the scan are paired too: their searches visit far fewer
+    # boxes of a balanced tree with large leaves (a third of the time on a scene with 3 % of them)
+    passes = [("voxel", tau, 80 * tau, 128), ("voxel", tau / 2, 20 * tau, 128), ("uniform", None, 2 * tau, 32)]
     transformation, records = initial, []
-    for number, ((kind, voxel, threshold), target) in enumerate(zip(passes, scan_passes), start=1):
+    for number, ((kind, voxel, threshold, leafsize), target) in enumerate(zip(passes, scan_passes), start=1):
         on_stage(f"ICP pass {number} of 3")
         moved = _crop(transform_points(source, transformation), volume, "reconstruction")
         moved = voxel_downsample(moved, voxel) if kind == "voxel" else uniform_downsample(moved)
-        correction, record = icp_pass(moved, target, threshold, workers)
+        correction, record = icp_pass(moved, target, threshold, workers, leafsize=leafsize)
         transformation = correction @ transformation
         records.append({"pass": number, "downsampling": kind, "voxel": voxel, "threshold": threshold, **record})
     return transformation, records
