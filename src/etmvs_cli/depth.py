@@ -32,6 +32,9 @@ from etmvs_cli.weights import default_weights
 from etmvs_cli.weights.record import write_weights_record
 
 NUM_PLANES = 192
+#: final: the last stage's probability (DTU); product: the product of the four stages'
+#: (the authors' Tanks and Temples scripts, except on Lighthouse)
+CONFIDENCES = ("final", "product")
 
 
 @dataclass
@@ -49,6 +52,7 @@ class DepthOptions:
     depth_ratios: tuple[float, ...] = (0.5, 0.5, 0.5, 0.5)
     overwrite: bool = False
     adapt_minutes: float = 0.0
+    confidence: str = "final"
 
     def validate(self) -> None:
         if self.num_views < 2:
@@ -63,6 +67,8 @@ class DepthOptions:
             raise InputError(f"--depth-ratios needs 4 positive values, got {list(self.depth_ratios)}")
         if self.adapt_minutes < 0:
             raise InputError(f"--adapt must be a number of minutes, 0 or more, got {self.adapt_minutes}")
+        if self.confidence not in CONFIDENCES:
+            raise InputError(f"--confidence must be one of {', '.join(CONFIDENCES)}, got {self.confidence!r}")
 
 
 def resolve_weights(weights: Path | None) -> Path:
@@ -104,13 +110,16 @@ def load_model(options: DepthOptions, device: torch.device) -> torch.nn.Module:
     return model.to(device).eval()
 
 
-def predict(model: torch.nn.Module, views: ViewSet, device: torch.device) -> tuple[np.ndarray, np.ndarray]:
-    """Final-stage ``(depth, confidence)``, both (H, W) float32, for one view set."""
-    return predict_with_flatness(model, views, device)[:2]
+def predict(
+    model: torch.nn.Module, views: ViewSet, device: torch.device, confidence: str = "final"
+) -> tuple[np.ndarray, np.ndarray]:
+    """Final-stage ``(depth, confidence)``, both (H, W) float32, for one view set; ``confidence``
+    "product" multiplies the four stages' confidences (each at the input resolution)."""
+    return predict_with_flatness(model, views, device, confidence)[:2]
 
 
-def predict_with_flatness(model: torch.nn.Module, views: ViewSet,
-                          device: torch.device) -> tuple[np.ndarray, np.ndarray, float]:
+def predict_with_flatness(model: torch.nn.Module, views: ViewSet, device: torch.device,
+                          confidence: str = "final") -> tuple[np.ndarray, np.ndarray, float]:
     """:func:`predict`, and the share of pixels whose first-stage probability volume is nearly flat
     (:func:`etmvs_cli.diagnostics.flat_share`)."""
     images = torch.from_numpy(views.images).unsqueeze(0).to(device)
@@ -118,9 +127,13 @@ def predict_with_flatness(model: torch.nn.Module, views: ViewSet,
     depth_min = torch.tensor([views.depth_min], dtype=torch.float32, device=device)
     depth_max = torch.tensor([views.depth_max], dtype=torch.float32, device=device)
     with torch.inference_mode():
-        outputs = model(images, projections, depth_min, depth_max)
-    final = outputs[-1]
-    return final.depth[0].cpu().numpy(), final.confidence[0].cpu().numpy(), flat_share(outputs[0].probability)
+        stages = model(images, projections, depth_min, depth_max)
+    final = stages[-1]
+    if confidence == "product":
+        kept = torch.stack([s.confidence[0] for s in stages]).prod(0)
+    else:
+        kept = final.confidence[0]
+    return final.depth[0].cpu().numpy(), kept.cpu().numpy(), flat_share(stages[0].probability)
 
 
 def write_view_outputs(out_dir: Path, views: ViewSet, depth: np.ndarray, confidence: np.ndarray,
@@ -204,7 +217,7 @@ def _run_depth_locked(
         view_set = scene.load_views(
             view, options.num_views, options.max_width, options.max_height, NUM_PLANES, options.interval_scale
         )
-        depth, confidence, flat = predict_with_flatness(model, view_set, device)
+        depth, confidence, flat = predict_with_flatness(model, view_set, device, options.confidence)
         write_view_outputs(out_dir, view_set, depth, confidence, flat)
         written.append(view)
         if on_view is not None:

@@ -24,6 +24,7 @@ def depth(
     interval_scale: float = typer.Option(1.06, "--interval-scale", help="Factor on the cam file's depth interval (the DTU preset uses 1.06)."),
     ndepths: str = typer.Option("8,8,4,4", "--ndepths", help="Depth hypotheses per cascade stage, coarsest first."),
     depth_ratios: str = typer.Option("0.5,0.5,0.5,0.5", "--depth-ratios", help="Half-width of each refined search range in hypothesis intervals of the stage before it; value i sets stage i+2's range (the authors' indexing, so the last value is unused)."),
+    confidence: str = typer.Option("final", "--confidence", help="final: the last stage's probability (DTU); product: the product of the four stages' (the authors' Tanks and Temples scripts, Lighthouse excepted)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Recompute views whose outputs already exist (default: skip them, so an interrupted run resumes)."),
     adapt: float = typer.Option(0.0, "--adapt", help="First fine-tune a copy of the weights on this scene's own views for at most this many minutes (self-supervised: photometric, smoothness and multi-view consistency losses), kept as OUT/adapted.ckpt and reused on a rerun; 0: no adaptation."),
 ) -> None:
@@ -44,6 +45,7 @@ def depth(
         depth_ratios=tuple(parse_float_list(depth_ratios, "--depth-ratios")),
         overwrite=overwrite,
         adapt_minutes=adapt,
+        confidence=confidence,
     )
     if options.views == []:
         fail("--views: no view id given")

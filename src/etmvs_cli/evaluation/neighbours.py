@@ -13,13 +13,14 @@ from scipy.spatial import cKDTree
 _ORDER_CELL = 2.0
 
 
-def build_tree(points: np.ndarray, leafsize: int = 16) -> cKDTree:
-    """A KD-tree over ``points`` (N, 3); sliding-midpoint splits, which build fastest.
+def build_tree(points: np.ndarray, leafsize: int = 16, balanced: bool = False) -> cKDTree:
+    """A KD-tree over ``points`` (N, 3); sliding-midpoint splits, which build fastest, unless
+    ``balanced`` (median splits and boxes shrunk to the points, for many far queries).
 
     Small leaves suit searches of a small radius (the thinning); leaves of about 64 points make
     nearest-neighbour searches from far away (outliers, holes) visit fewer boxes.
     """
-    return cKDTree(points, leafsize=leafsize, balanced_tree=False, compact_nodes=False)
+    return cKDTree(points, leafsize=leafsize, balanced_tree=balanced, compact_nodes=balanced)
 
 
 def spatial_order(points: np.ndarray, cell: float = _ORDER_CELL) -> np.ndarray:
@@ -38,18 +39,29 @@ def spatial_order(points: np.ndarray, cell: float = _ORDER_CELL) -> np.ndarray:
     return np.argsort(key)
 
 
-def nearest_distances(
-    queries: np.ndarray, tree: cKDTree, max_distance: float, workers: int = -1
-) -> np.ndarray:
-    """Euclidean distance (N,) from each of ``queries`` (N, 3) to its nearest point of ``tree``.
+def nearest_neighbours(
+    queries: np.ndarray, tree: cKDTree, max_distance: float, workers: int = -1, order_cell: float = _ORDER_CELL
+) -> tuple[np.ndarray, np.ndarray]:
+    """Distance (N,) and index (N,) of the nearest point of ``tree`` to each of ``queries`` (N, 3).
 
-    Exact below ``max_distance``; ``inf`` where no point of the tree is closer than that (the
-    smaller ``max_distance``, the less a query far from every target costs).
+    Exact below ``max_distance``; distance ``inf`` and index ``tree.n`` where no point of the tree
+    is closer than that (the smaller ``max_distance``, the less a query far from every target
+    costs). ``order_cell``: the edge of the cells that order the queries, in the clouds' unit (a
+    few hundred points per cell).
     """
     distances = np.full(len(queries), np.inf)
+    indices = np.full(len(queries), tree.n, dtype=np.int64)
     if len(queries) == 0 or tree.n == 0:
-        return distances
-    order = spatial_order(queries)
-    found, _ = tree.query(queries[order], k=1, distance_upper_bound=max_distance, workers=workers)
+        return distances, indices
+    order = spatial_order(queries, order_cell)
+    found, index = tree.query(queries[order], k=1, distance_upper_bound=max_distance, workers=workers)
     distances[order] = found
-    return distances
+    indices[order] = index
+    return distances, indices
+
+
+def nearest_distances(
+    queries: np.ndarray, tree: cKDTree, max_distance: float, workers: int = -1, order_cell: float = _ORDER_CELL
+) -> np.ndarray:
+    """The distances of :func:`nearest_neighbours`: (N,), ``inf`` beyond ``max_distance``."""
+    return nearest_neighbours(queries, tree, max_distance, workers, order_cell)[0]
