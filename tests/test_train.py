@@ -415,5 +415,5 @@ def test_exported_weights_hold_the_model_and_the_card(tmp_path):
     broken["features.level0.0.conv.weight"] = torch.full_like(broken["features.level0.0.conv.weight"], float("nan"))
     model.load_state_dict(broken)
     save_checkpoint(source, model)
-    with pytest.raises(CheckpointError, match="not finite"):
+    with pytest.raises(CheckpointError, match=f"{source}: tensor .* non-finite"):
         export_weights(source, tmp_path / "bad.ckpt", {})

@@ -21,11 +21,8 @@ def export_weights(source: str | Path, dest: str | Path, card: dict[str, Any]) -
     checkpoints reads it. Training metadata of ``source`` (paths, random state) is dropped;
     ``card`` says what the weights are (data, recipe, steps, measured quality).
     """
+    model = load_checkpoint(source)  # refuses non-finite tensors, naming the file
     content = torch.load(source, map_location="cpu", weights_only=True)
-    model = load_checkpoint(content)
-    for name, tensor in model.state_dict().items():
-        if tensor.is_floating_point() and not torch.isfinite(tensor).all():
-            raise CheckpointError(f"{source}: tensor {name} is not finite; refusing to export it")
     save_checkpoint(dest, model, epoch=int(content.get("epoch", 0)), etmvs=dict(card))
     size = Path(dest).stat().st_size
     if size > MAX_SHIPPED_BYTES:
