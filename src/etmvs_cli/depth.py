@@ -14,7 +14,8 @@ from __future__ import annotations
 
 import shutil
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +26,7 @@ from etmvs_cli.errors import InputError
 from etmvs_cli.io.atomic import atomic_path
 from etmvs_cli.io.mvsnet import CamFile, write_cam, write_pfm
 from etmvs_cli.preview import depth_preview, write_image
+from etmvs_cli.run import ClusterOptions, ViewJob, map_views
 from etmvs_cli.scene import Scene, ViewSet
 from etmvs_cli.weights import default_weights
 
@@ -45,8 +47,10 @@ class DepthOptions:
     ndepths: tuple[int, ...] = (8, 8, 4, 4)
     depth_ratios: tuple[float, ...] = (0.5, 0.5, 0.5, 0.5)
     overwrite: bool = False
+    cluster: ClusterOptions = field(default_factory=ClusterOptions)
 
     def validate(self) -> None:
+        self.cluster.validate()
         if self.num_views < 2:
             raise InputError(f"--num-views must be at least 2 (a reference and a source), got {self.num_views}")
         if self.max_width < 64 or self.max_height < 64:
@@ -145,26 +149,46 @@ def run_depth(
     missing = [v for v in views if v not in scene.pairs]
     if missing:
         raise InputError(f"--views names view(s) {missing} that pair.txt does not list", scene.root / "pair.txt")
-    device = resolve_device(options.device)
     todo = [v for v in views if options.overwrite or not view_is_done(out_dir, v)]
-    model = load_model(options, device) if todo else None
     out_dir.mkdir(parents=True, exist_ok=True)
     with atomic_path(out_dir / "pair.txt") as tmp:
         shutil.copyfile(scene.root / "pair.txt", tmp)
     if on_start is not None:
         on_start(len(views))
-    written = []
     for view in views:
-        if view not in todo:
-            if on_view is not None:
-                on_view(view, True)
-            continue
-        view_set = scene.load_views(
-            view, options.num_views, options.max_width, options.max_height, NUM_PLANES, options.interval_scale
-        )
-        depth, confidence = predict(model, view_set, device)
-        write_view_outputs(out_dir, view_set, depth, confidence)
+        if view not in todo and on_view is not None:
+            on_view(view, True)
+    job = ViewJob(setup=partial(_DepthWorker.start, scene.root.resolve(), out_dir.resolve(), options),
+                  work=_DepthWorker.estimate, device=options.device)
+    written = []
+    for view in map_views(job, todo, options.cluster):
         written.append(view)
         if on_view is not None:
             on_view(view, False)
     return written
+
+
+@dataclass
+class _DepthWorker:
+    """What one worker holds: the scene, the network on its device, where the outputs go."""
+
+    scene: Scene
+    model: torch.nn.Module
+    device: torch.device
+    out_dir: Path
+    options: DepthOptions
+
+    @classmethod
+    def start(cls, scene_dir: Path, out_dir: Path, options: DepthOptions) -> _DepthWorker:
+        device = resolve_device(options.device)
+        return cls(Scene(scene_dir), load_model(options, device), device, out_dir, options)
+
+    def estimate(self, view: int) -> int:
+        """Depth and confidence of ``view``, its five files written; returns ``view``."""
+        options = self.options
+        view_set = self.scene.load_views(
+            view, options.num_views, options.max_width, options.max_height, NUM_PLANES, options.interval_scale
+        )
+        depth, confidence = predict(self.model, view_set, self.device)
+        write_view_outputs(self.out_dir, view_set, depth, confidence)
+        return view

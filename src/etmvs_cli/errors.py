@@ -34,3 +34,7 @@ class ReconstructionError(EtmvsError):
 
 class TrainingError(EtmvsError):
     """Training cannot go on (NaN loss, a dataset in the wrong layout, ...)."""
+
+
+class ClusterError(EtmvsError):
+    """The cluster cannot be used: Ray missing, its head unreachable, or workers dead beyond retries."""

@@ -30,6 +30,7 @@ from pathlib import Path
 
 from etmvs_cli.errors import InputError
 from etmvs_cli.io.atomic import write_text_atomic
+from etmvs_cli.run import ClusterOptions
 from etmvs_cli.scene_writer import SceneOptions
 from etmvs_cli.sfm import SfmOptions
 
@@ -48,6 +49,7 @@ class DepthStageOptions:
     num_views: int = 5
     max_width: int = 1152
     max_height: int = 864
+    cluster: ClusterOptions = field(default_factory=ClusterOptions)
 
     def settings(self) -> dict:
         weights = None if self.weights is None else str(Path(self.weights).resolve())
@@ -62,6 +64,7 @@ class FusionStageOptions:
     conf: float | None = None
     method: str = "dynamic"
     device: str = "auto"
+    cluster: ClusterOptions = field(default_factory=ClusterOptions)
 
     def settings(self) -> dict:
         return {"conf": self.conf, "method": self.method}
@@ -269,7 +272,8 @@ def _run_depth(run: _Run) -> dict:
 
     opts = run.options.depth
     options = DepthOptions(weights=opts.weights, num_views=opts.num_views, max_width=opts.max_width,
-                           max_height=opts.max_height, device=opts.device, overwrite=run.overwrite_depth)
+                           max_height=opts.max_height, device=opts.device, overwrite=run.overwrite_depth,
+                           cluster=opts.cluster)
     state = {"done": 0, "total": None}
 
     def on_start(total: int) -> None:
@@ -291,7 +295,7 @@ def _run_fusion(run: _Run) -> dict:
     from etmvs_cli.fusion import FusionOptions, fuse_workspace
 
     opts = run.options.fusion
-    options = FusionOptions(method=opts.method, conf=opts.conf, device=opts.device)
+    options = FusionOptions(method=opts.method, conf=opts.conf, device=opts.device, cluster=opts.cluster)
     run.progress.begin("fusion", None)
     options.validate()
     result = fuse_workspace(run.ws.depth_dir, run.ws.cloud_path, options,

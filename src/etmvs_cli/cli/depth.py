@@ -7,6 +7,7 @@ from pathlib import Path
 import typer
 
 from etmvs_cli.cli.app import app
+from etmvs_cli.cli.cluster import CLUSTER_OPT, RAY_ACTORS_OPT, RAY_ADDRESS_OPT, RAY_CPUS_OPT, cluster_options
 from etmvs_cli.cli.common import console, fail, parse_float_list, parse_int_list, progress_bar, reports_errors
 
 
@@ -25,6 +26,10 @@ def depth(
     ndepths: str = typer.Option("8,8,4,4", "--ndepths", help="Depth hypotheses per cascade stage, coarsest first."),
     depth_ratios: str = typer.Option("0.5,0.5,0.5,0.5", "--depth-ratios", help="Half-width of each refined search range in hypothesis intervals of the stage before it; value i sets stage i+2's range (the authors' indexing, so the last value is unused)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Recompute views whose outputs already exist (default: skip them, so an interrupted run resumes)."),
+    cluster: str = CLUSTER_OPT,
+    ray_address: str = RAY_ADDRESS_OPT,
+    ray_actors: int = RAY_ACTORS_OPT,
+    ray_cpus: int = RAY_CPUS_OPT,
 ) -> None:
     """Estimate a depth and a confidence map for every view of an MVSNet-layout scene."""
     from etmvs_cli.depth import DepthOptions, run_depth
@@ -41,6 +46,7 @@ def depth(
         ndepths=tuple(ndepth_values),
         depth_ratios=tuple(parse_float_list(depth_ratios, "--depth-ratios")),
         overwrite=overwrite,
+        cluster=cluster_options(cluster, ray_address, ray_actors, ray_cpus),
     )
     if options.views == []:
         fail("--views: no view id given")

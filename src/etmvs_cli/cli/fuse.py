@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING, Annotated, Optional
 import typer
 
 from etmvs_cli.cli.app import app
+from etmvs_cli.cli.cluster import CLUSTER_OPT, RAY_ACTORS_OPT, RAY_ADDRESS_OPT, RAY_CPUS_OPT, cluster_options
 from etmvs_cli.cli.common import console, parse_int_list, progress_bar, reports_errors
 from etmvs_cli.errors import InputError
 
@@ -49,6 +50,10 @@ def fuse(
         "--mesh-trim", help="Drop mesh vertices whose Poisson density is below this quantile.")] = 0.02,
     save_masks: Annotated[bool, typer.Option(
         "--save-masks", help="Write photometric / geometric / final mask PNGs per view to <out stem>_masks/.")] = False,
+    cluster: str = CLUSTER_OPT,
+    ray_address: Optional[str] = RAY_ADDRESS_OPT,
+    ray_actors: int = RAY_ACTORS_OPT,
+    ray_cpus: int = RAY_CPUS_OPT,
 ) -> None:
     """Fuse depth maps into a coloured point cloud with normals; statistics go to <out stem>.stats.json."""
     from etmvs_cli.fusion import FusionOptions
@@ -64,7 +69,8 @@ def fuse(
     mesh_options.validate()
     options = FusionOptions(method=method, conf=conf, views=parse_int_list(views, "--views"), device=device,
                             min_views=min_views, max_reproj_px=max_reproj_px, max_rel_depth=max_rel_depth,
-                            normals=normals, save_masks=save_masks, workers=workers)
+                            normals=normals, save_masks=save_masks, workers=workers,
+                            cluster=cluster_options(cluster, ray_address, ray_actors, ray_cpus))
     options.validate()
 
     result = _fuse_with_progress(workspace, out, options)

@@ -7,6 +7,7 @@ from pathlib import Path
 import typer
 
 from etmvs_cli.cli.app import app
+from etmvs_cli.cli.cluster import CLUSTER_OPT, RAY_ACTORS_OPT, RAY_ADDRESS_OPT, RAY_CPUS_OPT, cluster_options
 from etmvs_cli.cli.common import console, fail, parse_float_list, progress_bar, reports_errors
 from etmvs_cli.reconstruct import STAGES, Progress
 
@@ -141,6 +142,10 @@ def reconstruct(
     depth_range: str = DEPTH_RANGE_OPT,
     bbox: str = BBOX_OPT,
     verbose: bool = VERBOSE_OPT,
+    cluster: str = CLUSTER_OPT,
+    ray_address: str = RAY_ADDRESS_OPT,
+    ray_actors: int = RAY_ACTORS_OPT,
+    ray_cpus: int = RAY_CPUS_OPT,
 ) -> None:
     """Photos to a point cloud and a mesh: poses, views, depth, fusion, mesh.
 
@@ -154,13 +159,14 @@ def reconstruct(
         run_pipeline,
     )
 
+    on_cluster = cluster_options(cluster, ray_address, ray_actors, ray_cpus)
     options = PipelineOptions(
         sfm=sfm_options(max_image_size, max_features, matcher, camera_model, camera_mode, intrinsics, seed, threads,
                         verbose),
         scene=scene_options(num_sources, depth_range, bbox),
         depth=DepthStageOptions(weights=weights, device=device, num_views=num_views, max_width=max_width,
-                                max_height=max_height),
-        fusion=FusionStageOptions(conf=conf, device=device),
+                                max_height=max_height, cluster=on_cluster),
+        fusion=FusionStageOptions(conf=conf, device=device, cluster=on_cluster),
         mesh=MeshStageOptions(enabled=mesh, depth=mesh_depth),
     )
     with progress_bar() as bars:

@@ -13,6 +13,7 @@ import json
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
+from functools import partial
 from pathlib import Path
 
 import cv2
@@ -35,7 +36,7 @@ from etmvs_cli.geometry.reprojection import (
 )
 from etmvs_cli.io.atomic import atomic_path, write_text_atomic
 from etmvs_cli.io.ply import write_ply
-from etmvs_cli.threads import intra_op_threads, ordered_map
+from etmvs_cli.run import ClusterOptions, ViewJob, intra_op_threads, map_views
 
 METHODS = ("dynamic", "pcd")
 DEFAULT_CONF = {"dynamic": 0.55, "pcd": 0.9}
@@ -82,6 +83,7 @@ class FusionOptions:
     workers: int = 0
     chunk_pairs: int = 1 << 18
     cache_views: int = 24
+    cluster: ClusterOptions = field(default_factory=ClusterOptions)
 
     def confidence_threshold(self) -> float:
         return DEFAULT_CONF[self.method] if self.conf is None else float(self.conf)
@@ -111,6 +113,7 @@ class FusionOptions:
             raise InputError("chunk_pairs and cache_views must be positive, normal_neighbours at least 3")
         if self.workers < 0:
             raise InputError(f"--workers must be 0 (automatic) or more, got {self.workers}")
+        self.cluster.validate()
 
     def view_workers(self, device: torch.device) -> int:
         """How many reference views to fuse at once on ``device`` (see ``workers``)."""
@@ -251,15 +254,14 @@ def fuse_cloud(
     if not views:
         raise InputError("no view to fuse (--views is empty)")
 
-    def fuse_one(view: int) -> tuple[_ViewPoints, float]:
-        started = time.perf_counter()
-        fused = _fuse_view(ws, view, rule, conf, options, mask_dir)
-        return fused, time.perf_counter() - started
-
+    mask_dir = mask_dir.resolve() if mask_dir is not None else None
+    job = ViewJob(setup=partial(_open_workspace, Path(workspace).resolve(), options),
+                  work=partial(_fuse_timed, rule=rule, conf=conf, options=options, mask_dir=mask_dir),
+                  device=options.device)
     workers = options.view_workers(device)
     points, colors, centres, normals, stats = [], [], [], [], []
     with intra_op_threads(1 if workers > 1 and device.type == "cpu" else torch.get_num_threads()):
-        for done, (fused, seconds) in enumerate(ordered_map(fuse_one, views, workers), start=1):
+        for done, (fused, seconds) in enumerate(map_views(job, views, options.cluster, workers), start=1):
             points.append(fused.points)
             colors.append(fused.colors)
             normals.append(fused.normals)
@@ -271,6 +273,17 @@ def fuse_cloud(
     return FusedCloud(points=_concatenate(points), colors=_concatenate(colors),
                       normals=_concatenate(normals) if options.normals == "depth" else None, views=stats,
                       centres=np.stack(centres))
+
+
+def _open_workspace(root: Path, options: FusionOptions) -> FusionWorkspace:
+    return FusionWorkspace(root, resolve_device(options.device), cache_size=options.cache_views)
+
+
+def _fuse_timed(ws: FusionWorkspace, view: int, rule: ConsistencyRule, conf: float, options: FusionOptions,
+                mask_dir: Path | None) -> tuple[_ViewPoints, float]:
+    started = time.perf_counter()
+    fused = _fuse_view(ws, view, rule, conf, options, mask_dir)
+    return fused, time.perf_counter() - started
 
 
 def _concatenate(arrays: list[np.ndarray]) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""Running independent pieces of CPU work side by side in threads.
+"""Per-view work in this process: inline, or side by side in threads.
 
 Small tensor operations (a few hundred thousand elements, as in depth-map fusion) barely gain
 from PyTorch's intra-op threads: each operation splits its loop, wakes the pool and waits for
@@ -9,13 +9,14 @@ releases the GIL inside its kernels, and so do the NumPy and OpenCV file readers
 
 from __future__ import annotations
 
+import itertools
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager
 from typing import TypeVar
 
-import torch
+from etmvs_cli.run.job import ViewJob
 
 Item = TypeVar("Item")
 Result = TypeVar("Result")
@@ -28,6 +29,8 @@ def intra_op_threads(count: int) -> Iterator[None]:
     The setting is process-wide (``torch.set_num_threads``), so it also applies to any other
     thread of the process that runs PyTorch operations meanwhile.
     """
+    import torch  # here, so that choosing an executor does not load PyTorch
+
     previous = torch.get_num_threads()
     if count == previous:
         yield
@@ -64,3 +67,23 @@ def ordered_map(function: Callable[[Item], Result], items: Iterable[Item], worke
         for future in pending:
             future.cancel()
         pool.shutdown(wait=True)
+
+
+def run_local(job: ViewJob, items: Iterable[Item], workers: int = 1) -> Iterator[Result]:
+    """``job`` over ``items`` in this process (see :func:`ordered_map`); one state for all threads.
+
+    ``job.setup()`` runs at the first item, so nothing is loaded when there is nothing to do.
+    """
+    iterator = iter(items)
+    first = next(iterator, _NOTHING)
+    if first is _NOTHING:
+        return
+    state = job.setup()
+
+    def work(item: Item) -> Result:
+        return job.work(state, item)
+
+    yield from ordered_map(work, itertools.chain([first], iterator), workers)
+
+
+_NOTHING = object()

@@ -8,7 +8,7 @@ import time
 import pytest
 import torch
 
-from etmvs_cli.threads import intra_op_threads, ordered_map
+from etmvs_cli.run.local import intra_op_threads, ordered_map
 
 
 @pytest.mark.parametrize("workers", [1, 2, 4])
