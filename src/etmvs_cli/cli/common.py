@@ -9,6 +9,7 @@ from typing import TypeVar
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import (
     BarColumn,
     MofNCompleteColumn,
@@ -26,7 +27,7 @@ F = TypeVar("F", bound=Callable)
 
 def fail(message: str) -> None:
     """Print one red line and exit with status 1."""
-    console.print(f"[bold red]error:[/] {message}", soft_wrap=True)
+    console.print(f"[bold red]error:[/] {escape(message)}", soft_wrap=True)  # shown as written, [x] and all
     raise typer.Exit(1)
 
 

@@ -294,7 +294,7 @@ def _concatenate(arrays: list[np.ndarray]) -> np.ndarray:
     points: about 0.25 s instead of 0.6-1.1 s).
     """
     shape = (sum(len(a) for a in arrays), *arrays[0].shape[1:])
-    out = torch.empty(shape, dtype=torch.from_numpy(arrays[0][:0]).dtype).numpy()
+    out = torch.empty(shape, dtype=torch.from_numpy(arrays[0][:0].copy()).dtype).numpy()  # may be read-only
     return np.concatenate(arrays, out=out)
 
 

@@ -74,3 +74,9 @@ class ClusterOptions:
             raise InputError(f"--ray-cpus must be at least 1, got {self.cpus_per_actor}")
         if self.max_restarts < 0:
             raise InputError(f"max_restarts must be 0 or more, got {self.max_restarts}")
+        if self.distributed:
+            from etmvs_cli.run.ray_cluster import check_reachable, import_ray
+
+            import_ray(local=self.address is None)
+            if self.address is not None:
+                check_reachable(self.address)

@@ -17,6 +17,7 @@ import contextlib
 import logging
 import os
 import socket
+import sys
 import time
 from collections import deque
 from collections.abc import Iterable, Iterator
@@ -37,10 +38,20 @@ RESULTS_AHEAD_PER_WORKER = 2
 #: Seconds to wait for a TCP connection to the head before reporting it unreachable.
 CONNECT_TIMEOUT_S = 5.0
 LOCAL_HOST = "127.0.0.1"
+#: Read by Ray as it is imported: "0" makes it treat this machine as a cluster of one on 127.0.0.1.
+SINGLE_MACHINE_ENV = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
 
 
-def import_ray() -> ModuleType:
-    """The ``ray`` module, or :class:`ClusterError` saying how to install it."""
+def import_ray(local: bool = False) -> ModuleType:
+    """The ``ray`` module, or :class:`ClusterError` saying how to install it.
+
+    ``local``: the run will start its own Ray instance. Ray then gives its servers the machine's
+    network address (listening on every interface) unless, when it is first imported, the
+    environment says it is on one machine only; this process and the servers it starts then use
+    127.0.0.1. Joining a cluster needs the real address, so only a local run asks for this.
+    """
+    if local and "ray" not in sys.modules:
+        os.environ.setdefault(SINGLE_MACHINE_ENV, "0")
     try:
         import ray
     except ImportError:
@@ -85,7 +96,7 @@ def run_on_ray(job: ViewJob, items: Iterable[Item], options: ClusterOptions) -> 
     items = list(items)
     if not items:
         return
-    ray = import_ray()
+    ray = import_ray(local=options.address is None)
     with ray_session(ray, options):
         workers, resources = _start_workers(ray, job, options, len(items))
         try:
@@ -106,11 +117,10 @@ def ray_session(ray: ModuleType, options: ClusterOptions) -> Iterator[None]:
         return
     quiet = {"logging_level": logging.WARNING, "log_to_driver": False, "configure_logging": True}
     if options.address is not None:
-        check_reachable(options.address)
         try:
             ray.init(address=options.address, **quiet)
         except Exception as exc:  # Ray raises ConnectionError, RuntimeError, ValueError ...
-            raise ClusterError(f"cannot join the Ray cluster at {options.address}: {_first_line(exc)}") from None
+            raise ClusterError(f"cannot join the Ray cluster at {options.address}: {_join_failure(exc)}") from None
     else:
         ray.init(include_dashboard=False, _node_ip_address=LOCAL_HOST, **quiet)
     try:
@@ -183,11 +193,24 @@ def _ordered_results(ray: ModuleType, job: ViewJob, workers: list, items: list, 
             free_slots.extend([worker] * TASKS_PER_WORKER)
             continue
         index, worker = pending.pop(ref)
-        finished[index] = _result(ray, ref, f"{job.item_name} {items[index]}")
+        try:
+            finished[index] = _result(ray, ref, f"{job.item_name} {items[index]}")
+        except Exception as exc:  # raised once the items before it are yielded
+            finished[index] = _Failed(exc)
         free_slots.append(worker)
         while next_to_yield in finished:
-            yield finished.pop(next_to_yield)
+            result = finished.pop(next_to_yield)
+            if isinstance(result, _Failed):
+                raise result.error
+            yield result
             next_to_yield += 1
+
+
+class _Failed:
+    """An item whose work raised ``error``."""
+
+    def __init__(self, error: Exception):
+        self.error = error
 
 
 def _result(ray: ModuleType, ref, what: str):
@@ -209,6 +232,16 @@ def _result(ray: ModuleType, ref, what: str):
 def _describe(resources: dict) -> str:
     shown = {"num_cpus": "CPU", "num_gpus": "GPU", "CPU": "CPU", "GPU": "GPU"}
     return ", ".join(f"{value:g} {shown[key]}" for key, value in resources.items() if key in shown) or "nothing"
+
+
+def _join_failure(exc: BaseException) -> str:
+    import ray.exceptions
+
+    auth_error = getattr(ray.exceptions, "AuthenticationError", ())  # Ray >= 2.52
+    if isinstance(exc, auth_error) or isinstance(exc.__cause__, auth_error):
+        return ("it asks for an authentication token; set RAY_AUTH_MODE=token and RAY_AUTH_TOKEN (or "
+                "RAY_AUTH_TOKEN_PATH) to the head's token")
+    return _first_line(exc)
 
 
 def _first_line(exc: BaseException) -> str:
