@@ -164,6 +164,9 @@ def main() -> None:
 
     from etmvs_cli.run import ClusterOptions
 
+    from etmvs_cli.heap import reuse_freed_memory
+
+    reuse_freed_memory()  # as the etmvs command (and each Ray worker) does at start
     torch.set_num_threads(args.threads)
     ray.init(num_cpus=max(args.threads, 2), include_dashboard=False, _node_ip_address="127.0.0.1",
              logging_level="WARNING", log_to_driver=False)
@@ -176,7 +179,7 @@ def main() -> None:
         scene = FIXTURES / "scene_dino"
         print(f"depth: {len(views)} views of {scene.name} at 640 x 480 (network input 640 x 448, 5 views)")
         depth = alternate("depth", args.repeats,
-                          lambda: time_depth(scene, tmp / "local", views, args.device, None),
+                          lambda: time_depth(scene, tmp / "local", views, args.device, ClusterOptions()),
                           lambda: time_depth(scene, tmp / "ray", views, args.device, cluster))
         read, written = storage_per_view(tmp / "ray", scene, views[0], 5)
         print(f"depth storage per view: reads {read / 1e6:.2f} MB (5 images and cams), writes "
@@ -184,7 +187,7 @@ def main() -> None:
         if not args.skip_fusion:
             workspace = upsampled_workspace(FIXTURES / "fusion_dino", tmp / "fusion")
             print("fusion: the fixture's 16 views upsampled to 640 x 480, 10 sources each, dynamic check")
-            alternate("fusion", args.repeats, lambda: time_fusion(workspace, args.device, None),
+            alternate("fusion", args.repeats, lambda: time_fusion(workspace, args.device, ClusterOptions()),
                       lambda: time_fusion(workspace, args.device, cluster))
         dispatch = dispatch_seconds(ray, args.dispatch_items)
     ray.shutdown()

@@ -9,7 +9,7 @@ from etmvs_cli.run import ClusterOptions
 CLUSTER_OPT = typer.Option(
     "none", "--cluster",
     help="Where per-view work runs: none (this process) or ray (Ray workers; needs "
-         "pip install \"etmvs[cluster]\" and the workspace on a file system every node sees).")
+         "pip install \"etmvs\\[cluster]\" and the workspace on a file system every node sees).")
 RAY_ADDRESS_OPT = typer.Option(
     None, "--ray-address",
     help="HOST:PORT of a running Ray cluster's head (ray start --head), or auto. Default: start a "

@@ -63,6 +63,9 @@ class ViewWorker:
     """A long-lived worker: the job's state, built once, and one item per call of :meth:`run`."""
 
     def __init__(self, job: ViewJob, threads: int | None):
+        from etmvs_cli.heap import reuse_freed_memory
+
+        reuse_freed_memory()  # a worker is one long job, as the command-line process is (see heap.py)
         if threads is not None:
             import torch
 
@@ -168,7 +171,7 @@ def _ordered_results(ray: ModuleType, job: ViewJob, workers: list, items: list, 
                      resources: dict) -> Iterator:
     starting = {worker.start.remote(): worker for worker in workers}
     free_slots: deque = deque()  # one entry per task a ready worker can take now
-    pending: dict = {}  # task reference -> item index
+    pending: dict = {}  # task reference -> (item index, the worker running it)
     finished: dict[int, object] = {}
     next_to_send, next_to_yield = 0, 0
     results_ahead = RESULTS_AHEAD_PER_WORKER * len(workers)
