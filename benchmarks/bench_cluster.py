@@ -1,8 +1,9 @@
 """Per-view overhead of the Ray cluster path against one process, at 640 x 480.
 
 Depth: the same views of the dino scene (640 x 480 photos; network input 640 x 448, 5 views per
-estimate, the bundled weights) run by ``run_depth`` in this process and by one Ray worker with as
-many PyTorch threads, alternately, ``--repeats`` times each. A view's time is taken between
+estimate, the bundled weights) run by ``run_depth`` in a fresh process (as an ``etmvs depth``
+command runs) and by one fresh Ray worker with as many PyTorch threads, alternately,
+``--repeats`` times each. A view's time is taken between
 consecutive results ((t_last - t_first) / (N - 1)), so each side's fixed start-up (loading the
 network; starting a worker process) is measured on its own. The ratio is the median of the
 per-pair ratios.
@@ -10,8 +11,10 @@ per-pair ratios.
 Fusion: the same for the fixture workspace's 16 views upsampled to 640 x 480 (10 sources each),
 one view at a time on both sides.
 
-Dispatch: the driver's own cost per item, from a job that does nothing, pushed through two
-workers: the most views per second one driver can hand out, however many workers it has.
+Dispatch: what the cluster path adds per item, from a job that does nothing (as a depth view
+returns, only its id) and from one that returns a fusion view's points (110,000 points, 15 bytes
+each), pushed through two workers: the per-view overhead without the noise of the views' own
+time, and the most views per second one driver can hand out, however many workers it has.
 
 From these it prints the scaling they imply for N workers, and the bytes read and written per
 view (to size the shared storage).
@@ -28,6 +31,7 @@ import argparse
 import os
 import shutil
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -44,7 +48,9 @@ def _parse() -> argparse.Namespace:
     parser.add_argument("--threads", type=int, default=2, help="PyTorch threads of each side")
     parser.add_argument("--device", default="cpu", help="cpu or cuda (then the worker takes one GPU)")
     parser.add_argument("--dispatch-items", type=int, default=400)
+    parser.add_argument("--skip-depth", action="store_true")
     parser.add_argument("--skip-fusion", action="store_true")
+    parser.add_argument("--child", nargs="+", help=argparse.SUPPRESS)  # the one-process side
     return parser.parse_args()
 
 
@@ -54,6 +60,16 @@ def _nothing() -> None:
 
 def _same(state: None, item: int) -> int:
     return item
+
+
+def _points(state: None, item: int):
+    import numpy as np
+
+    return np.full((FUSION_POINTS, 3), item, np.float32), np.full((FUSION_POINTS, 3), item % 256, np.uint8)
+
+
+#: about the points one 640 x 480 view gives in fusion (a third of its pixels)
+FUSION_POINTS = 110_000
 
 
 def time_depth(scene: Path, out: Path, views: list[int], device: str, cluster) -> tuple[float, float]:
@@ -107,6 +123,36 @@ def upsampled_workspace(source: Path, root: Path, scale: int = 2) -> Path:
     return root
 
 
+def in_fresh_process(args: argparse.Namespace, kind: str, path: Path, views: list[int]) -> tuple[float, float]:
+    """``time_depth`` or ``time_fusion`` in this process only, in a new Python process."""
+    command = [sys.executable, __file__, "--threads", str(args.threads), "--device", args.device,
+               "--child", kind, str(path), ",".join(map(str, views))]
+    done = subprocess.run(command, capture_output=True, text=True)
+    if done.returncode != 0:
+        sys.exit(f"the one-process run failed: {done.stderr[-2000:]}")
+    first, per_view = done.stdout.split()[-2:]
+    return float(first), float(per_view)
+
+
+def child(args: argparse.Namespace) -> None:
+    """The one-process side: the command-line start-up (heap, threads), one run, two numbers."""
+    import torch
+
+    from etmvs_cli.heap import reuse_freed_memory
+    from etmvs_cli.run import ClusterOptions
+
+    reuse_freed_memory()
+    torch.set_num_threads(args.threads)
+    kind, path, views = args.child
+    with tempfile.TemporaryDirectory() as tmp:
+        if kind == "depth":
+            timed = time_depth(Path(path), Path(tmp), [int(v) for v in views.split(",")], args.device,
+                               ClusterOptions())
+        else:
+            timed = time_fusion(Path(path), args.device, ClusterOptions())
+    print(*timed)
+
+
 def alternate(name: str, repeats: int, one_process, on_cluster) -> dict:
     """Both sides ``repeats`` times, alternating; prints every run; returns the medians."""
     pairs = []
@@ -126,15 +172,17 @@ def alternate(name: str, repeats: int, one_process, on_cluster) -> dict:
     return summary
 
 
-def dispatch_seconds(ray_module, items: int) -> float:
+def dispatch_seconds(work, items: int) -> float:
+    """Seconds per item of ``work`` through two Ray workers, their start-up left out."""
     from etmvs_cli.run import ClusterOptions, ViewJob, map_views
 
-    job = ViewJob(setup=_nothing, work=_same)
+    job = ViewJob(setup=_nothing, work=work)
     cluster = ClusterOptions(backend="ray", actors=2, cpus_per_actor=1)
-    list(map_views(job, range(20), cluster))  # workers' first start out of the timing
-    started = time.perf_counter()
-    assert list(map_views(job, range(items), cluster)) == list(range(items))
-    return (time.perf_counter() - started) / items
+    stamps = []
+    for _ in map_views(job, range(items), cluster):
+        stamps.append(time.perf_counter())
+    skip = min(10, items // 4)  # the first results wait for the workers to start
+    return (stamps[-1] - stamps[skip]) / (len(stamps) - 1 - skip)
 
 
 def storage_per_view(out: Path, scene: Path, view: int, num_views: int) -> tuple[int, int]:
@@ -152,6 +200,8 @@ def storage_per_view(out: Path, scene: Path, view: int, num_views: int) -> tuple
 
 def main() -> None:
     args = _parse()
+    if args.child:
+        return child(args)
     if not FIXTURES.is_dir():
         sys.exit("skipped: ../shared/reference/fixtures is absent (the dino scene comes from there)")
     try:
@@ -164,10 +214,6 @@ def main() -> None:
 
     from etmvs_cli.run import ClusterOptions
 
-    from etmvs_cli.heap import reuse_freed_memory
-
-    reuse_freed_memory()  # as the etmvs command (and each Ray worker) does at start
-    torch.set_num_threads(args.threads)
     ray.init(num_cpus=max(args.threads, 2), include_dashboard=False, _node_ip_address="127.0.0.1",
              logging_level="WARNING", log_to_driver=False)
     cluster = ClusterOptions(backend="ray", actors=1, cpus_per_actor=args.threads)
@@ -177,25 +223,35 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         scene = FIXTURES / "scene_dino"
-        print(f"depth: {len(views)} views of {scene.name} at 640 x 480 (network input 640 x 448, 5 views)")
-        depth = alternate("depth", args.repeats,
-                          lambda: time_depth(scene, tmp / "local", views, args.device, ClusterOptions()),
-                          lambda: time_depth(scene, tmp / "ray", views, args.device, cluster))
-        read, written = storage_per_view(tmp / "ray", scene, views[0], 5)
-        print(f"depth storage per view: reads {read / 1e6:.2f} MB (5 images and cams), writes "
-              f"{written / 1e6:.2f} MB (depth, confidence, cam, image, preview)")
+        depth = None
+        if not args.skip_depth:
+            print(f"depth: {len(views)} views of {scene.name} at 640 x 480 (network input 640 x 448, 5 views)")
+            depth = alternate("depth", args.repeats,
+                              lambda: in_fresh_process(args, "depth", scene, views),
+                              lambda: time_depth(scene, tmp / "ray", views, args.device, cluster))
+            read, written = storage_per_view(tmp / "ray", scene, views[0], 5)
+            print(f"depth storage per view: reads {read / 1e6:.2f} MB (5 images and cams), writes "
+                  f"{written / 1e6:.2f} MB (depth, confidence, cam, image, preview)")
         if not args.skip_fusion:
             workspace = upsampled_workspace(FIXTURES / "fusion_dino", tmp / "fusion")
             print("fusion: the fixture's 16 views upsampled to 640 x 480, 10 sources each, dynamic check")
-            alternate("fusion", args.repeats, lambda: time_fusion(workspace, args.device, ClusterOptions()),
+            alternate("fusion", args.repeats, lambda: in_fresh_process(args, "fusion", workspace, []),
                       lambda: time_fusion(workspace, args.device, cluster))
-        dispatch = dispatch_seconds(ray, args.dispatch_items)
+    dispatch = dispatch_seconds(_same, args.dispatch_items)
+    print(f"dispatch, nothing returned: {dispatch * 1e3:.2f} ms per item ({1 / dispatch:.0f} items/s at most)")
+    payload = dispatch_seconds(_points, max(args.dispatch_items // 4, 40))
+    print(f"dispatch, a fusion view's points returned: {payload * 1e3:.2f} ms per item "
+          f"({1 / payload:.0f} items/s at most)")
     ray.shutdown()
-    print(f"dispatch: {dispatch * 1e3:.2f} ms of the driver per item ({1 / dispatch:.0f} items/s at most)")
-    per_view = depth["per_view"] * depth["ratio"]
-    print(f"implied depth scaling (one worker = {depth['per_view']:.2f} s/view here, "
-          f"{per_view:.2f} s/view on the cluster path):")
-    for workers in (1, 2, 4, 8, 16, 64, 256, 1024):
+    if depth is None:
+        return
+    # two workers share the measured time per item: a view on one worker costs at most twice it
+    print(f"per-view overhead from dispatch: at most {2 * dispatch / depth['per_view'] * 100:.3f} % of a "
+          f"depth view ({2 * dispatch * 1e3:.2f} ms of {depth['per_view']:.2f} s here)")
+    per_view = depth["per_view"] + 2 * dispatch
+    print(f"implied depth scaling (one worker = {depth['per_view']:.2f} s/view here, driver "
+          f"{dispatch * 1e3:.2f} ms per view):")
+    for workers in (1, 2, 4, 8, 16, 64, 256, 1024, 4096):
         rate = min(workers / per_view, 1 / dispatch)
         print(f"  {workers:5d} workers: {rate:8.2f} views/s, {rate * depth['per_view'] / workers * 100:5.1f} % "
               f"of {workers} ideal one-process workers; 10,000 views in {10_000 / rate / 3600:6.2f} h")

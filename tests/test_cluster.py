@@ -130,6 +130,7 @@ def ray_head():
         for process in alive:  # only processes of this head, by their id
             process.kill()
         log.close()
+        shutil.rmtree(temp_dir, ignore_errors=True)
 
 
 @pytest.fixture(scope="module")
