@@ -278,6 +278,7 @@ def test_a_killed_driver_leaves_a_workspace_a_rerun_finishes(ray_head, scene, re
     _assert_same_files(visible, reference / "depth")
 
 
+@pytest.mark.slow
 def test_an_error_on_a_worker_is_one_line_naming_its_file(ray_head, scene, tmp_path):
     address, _ = ray_head
     bogus = tmp_path / "weights.ckpt"
@@ -294,6 +295,7 @@ def _square_later_first(state: float, item: int) -> int:
     return item * item
 
 
+@pytest.mark.slow
 def test_results_come_in_item_order_and_errors_as_themselves(ray_head):
     address, _ = ray_head
     job = ViewJob(setup=lambda: 0.05, work=_square_later_first, item_name="item")

@@ -2,9 +2,8 @@
 
 Each worker is an actor that calls ``job.setup()`` once (loads the network, opens the workspace)
 and then runs ``job.work`` for one item per task. The driver keeps every ready worker busy with
-at most :data:`TASKS_PER_WORKER` items queued (so the next item's inputs are on their way while
-one runs), holds finished results until the items before them are done, and yields them in item
-order. A worker that dies is started again by Ray, up to ``max_restarts`` times, and its unfinished
+at most :data:`TASKS_PER_WORKER` items queued (so the next item is waiting when one ends), holds
+finished results until the items before them are done, and yields them in item order. A worker that dies is started again by Ray, up to ``max_restarts`` times, and its unfinished
 items are sent to it again; an item whose worker died more often fails with :class:`ClusterError`.
 
 Where the outputs are files (depth maps), the workers write them to the shared workspace
@@ -240,7 +239,7 @@ def _describe(resources: dict) -> str:
 def _join_failure(exc: BaseException) -> str:
     import ray.exceptions
 
-    auth_error = getattr(ray.exceptions, "AuthenticationError", ())  # Ray >= 2.52
+    auth_error = getattr(ray.exceptions, "AuthenticationError", ())  # absent from older Ray
     if isinstance(exc, auth_error) or isinstance(exc.__cause__, auth_error):
         return ("it asks for an authentication token; set RAY_AUTH_MODE=token and RAY_AUTH_TOKEN (or "
                 "RAY_AUTH_TOKEN_PATH) to the head's token")
