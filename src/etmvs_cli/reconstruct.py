@@ -35,6 +35,7 @@ from etmvs_cli.io.atomic import write_text_atomic
 from etmvs_cli.io.lock import folder_lock
 from etmvs_cli.poses.options import SfmOptions
 from etmvs_cli.poses.scene_writer import SceneOptions
+from etmvs_cli.run import ClusterOptions
 
 STAGES = ("poses", "views", "depth", "fusion", "mesh")
 SUMMARY_VERSION = 1
@@ -52,6 +53,7 @@ class DepthStageOptions:
     max_width: int = 1152
     max_height: int = 864
     adapt_minutes: float = 0.0
+    cluster: ClusterOptions = field(default_factory=ClusterOptions)
 
     def settings(self) -> dict:
         weights = None if self.weights is None else str(Path(self.weights).resolve())
@@ -66,6 +68,7 @@ class FusionStageOptions:
     conf: float | None = None
     method: str = "dynamic"
     device: str = "auto"
+    cluster: ClusterOptions = field(default_factory=ClusterOptions)
 
     def settings(self) -> dict:
         return {"conf": self.conf, "method": self.method}
@@ -284,7 +287,7 @@ def _run_depth(run: _Run) -> dict:
     opts = run.options.depth
     options = DepthOptions(weights=opts.weights, num_views=opts.num_views, max_width=opts.max_width,
                            max_height=opts.max_height, device=opts.device, overwrite=run.overwrite_depth,
-                           adapt_minutes=opts.adapt_minutes)
+                           adapt_minutes=opts.adapt_minutes, cluster=opts.cluster)
     state = {"done": 0, "total": None}
 
     def on_start(total: int) -> None:
@@ -313,7 +316,7 @@ def _run_fusion(run: _Run) -> dict:
     from etmvs_cli.fusion import FusionOptions, fuse_workspace
 
     opts = run.options.fusion
-    options = FusionOptions(method=opts.method, conf=opts.conf, device=opts.device)
+    options = FusionOptions(method=opts.method, conf=opts.conf, device=opts.device, cluster=opts.cluster)
     run.progress.begin("fusion", None)
     options.validate()
     result = fuse_workspace(run.ws.depth_dir, run.ws.cloud_path, options,

@@ -7,6 +7,7 @@ from pathlib import Path
 import typer
 
 from etmvs_cli.cli.app import app
+from etmvs_cli.cli.cluster import CLUSTER_OPT, RAY_ACTORS_OPT, RAY_ADDRESS_OPT, RAY_CPUS_OPT, cluster_options
 from etmvs_cli.cli.common import console, fail, parse_float_list, parse_int_list, progress_bar, reports_errors
 
 
@@ -27,6 +28,10 @@ def depth(
     confidence: str = typer.Option("final", "--confidence", help="final: the last stage's probability (DTU); product: the product of the four stages' (the authors' Tanks and Temples scripts, Lighthouse excepted)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Recompute views whose outputs already exist (default: skip them, so an interrupted run resumes)."),
     adapt: float = typer.Option(0.0, "--adapt", help="First fine-tune a copy of the weights on this scene's own views for at most this many minutes (self-supervised: photometric, smoothness and multi-view consistency losses), kept as OUT/adapted.ckpt and reused on a rerun; 0: no adaptation."),
+    cluster: str = CLUSTER_OPT,
+    ray_address: str = RAY_ADDRESS_OPT,
+    ray_actors: int = RAY_ACTORS_OPT,
+    ray_cpus: int = RAY_CPUS_OPT,
 ) -> None:
     """Estimate a depth and a confidence map for every view of an MVSNet-layout scene."""
     from etmvs_cli.depth import DepthOptions, run_depth
@@ -46,6 +51,7 @@ def depth(
         overwrite=overwrite,
         adapt_minutes=adapt,
         confidence=confidence,
+        cluster=cluster_options(cluster, ray_address, ray_actors, ray_cpus),
     )
     if options.views == []:
         fail("--views: no view id given")
