@@ -1,36 +1,36 @@
-"""Whole-process time and peak memory of ``etmvs depth`` for one DTU-sized view.
+"""``etmvs depth`` against the authors' implementation: one view, whole process, side by side.
 
-Builds a DTU-sized scene (1600 x 1200 photos, so the network runs at 1152 x 832 with the DTU
-preset) by upsampling the dino fixture, then runs ``etmvs depth ... --views 0`` in a fresh
-process (load, run, write one view), as a user would, with and without ``--overwrite`` of a
-warm disk cache. Prints seconds and the peak resident memory of the child, and the ratio against
-the reference implementation's 18.3 s / 2.0 GB measured on the same kind of 2-core machine.
+The dino scene upsampled 2x (1280 x 960 photos; the network runs at 1152 x 832 under the
+default 1152 x 864 limit, 5 views, 192 planes), CPU. Each run is a fresh process that loads,
+estimates and writes one view, as a user would run it: ``etmvs depth SCENE --out OUT --views 0``
+against ``../shared/baseline/depth_once.py`` on the same scene and checkpoint. The two alternate
+``--repeats`` times each; printed: every time, the median of the per-pair ratios, the peak
+resident memory of both, and how many depth pixels agree (relative difference < 1e-4).
 
     python benchmarks/bench_depth_command.py [--repeats 3] [--device cpu]
+
+Exits 0 with a reason when ``../shared/baseline`` is absent.
 """
 
 from __future__ import annotations
 
 import argparse
-import os
 import shutil
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from etmvs_cli.io.mvsnet import read_cam, write_cam
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from side_by_side import BASELINE, FIXTURES, alternate, baseline_missing_reason, machine_line, summarise  # noqa: E402
 
-REPO = Path(__file__).resolve().parents[1]
-FIXTURES = REPO.parent / "shared" / "reference" / "fixtures"
-REFERENCE_SECONDS, REFERENCE_PEAK_GB = 18.3, 2.0
+from etmvs_cli.io.mvsnet import read_cam, read_pfm, write_cam  # noqa: E402
 
 
-def make_dtu_sized_scene(root: Path, scale: float = 2.5) -> None:
-    """The dino scene with images and intrinsics upsampled by ``scale`` (640x480 -> 1600x1200)."""
+def make_upsampled_scene(root: Path, scale: float = 2.0) -> None:
+    """The dino scene with images and intrinsics upsampled by ``scale`` (640 x 480 -> 1280 x 960)."""
     source = FIXTURES / "scene_dino"
     (root / "images").mkdir(parents=True)
     (root / "cams").mkdir()
@@ -45,40 +45,44 @@ def make_dtu_sized_scene(root: Path, scale: float = 2.5) -> None:
         write_cam(root / "cams" / cam_path.name, cam)
 
 
-def run_once(scene: Path, out: Path, weights: Path, device: str) -> tuple[float, float]:
-    """Seconds and peak RSS (GB) of one ``etmvs depth`` child process."""
-    command = [sys.executable, "-m", "etmvs_cli", "depth", str(scene), "--out", str(out), "--weights",
-               str(weights), "--views", "0", "--num-views", "5", "--device", device, "--overwrite"]
-    start = time.perf_counter()
-    pid = os.fork()
-    if pid == 0:
-        os.execv(sys.executable, command)
-    _, status, usage = os.wait4(pid, 0)
-    seconds = time.perf_counter() - start
-    if os.waitstatus_to_exitcode(status) != 0:
-        raise SystemExit(f"etmvs depth failed: {' '.join(command)}")
-    return seconds, usage.ru_maxrss / 1024**2  # ru_maxrss is in KiB on Linux
-
-
-def main() -> None:
+def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=3, help="runs of each side (alternating)")
     parser.add_argument("--device", default="cpu")
-    parser.add_argument("--weights", type=Path, default=FIXTURES / "model_dino_trained" / "model.ckpt")
+    parser.add_argument("--num-views", type=int, default=5)
+    parser.add_argument("--max-width", type=int, default=1152)
+    parser.add_argument("--max-height", type=int, default=864)
+    parser.add_argument("--weights", type=Path, default=FIXTURES / "model_dino_trained" / "model.ckpt",
+                        help="a checkpoint in the authors' format (both sides load it)")
     args = parser.parse_args()
-    with tempfile.TemporaryDirectory() as tmp:
-        scene, out = Path(tmp) / "scene", Path(tmp) / "out"
-        make_dtu_sized_scene(scene)
-        runs = [run_once(scene, out, args.weights, args.device) for _ in range(args.repeats)]
-        depth = cv2.imread(str(out / "preview" / "00000000.png"))
-        seconds = min(s for s, _ in runs)
-        peak = max(p for _, p in runs)
-        print(f"network input: {depth.shape[1] // 3} x {depth.shape[0]} (W x H), 5 views, device {args.device}")
-        print(f"whole process (load, run, write one view): best {seconds:.2f} s of {[round(s, 2) for s, _ in runs]}")
-        print(f"peak resident memory: {peak:.2f} GB")
-        print(f"speed-up over the reference's {REFERENCE_SECONDS} s: {REFERENCE_SECONDS / seconds:.2f}x; "
-              f"memory ratio {peak / REFERENCE_PEAK_GB:.2f} of its {REFERENCE_PEAK_GB} GB")
+    reason = baseline_missing_reason()
+    if reason is not None:
+        print(f"skipped: {reason}")
+        return 0
+    with tempfile.TemporaryDirectory(prefix="bench_depth_") as tmp:
+        root = Path(tmp)
+        scene, out, theirs_pfm = root / "scenes" / "dino2x", root / "out", root / "theirs.pfm"
+        make_upsampled_scene(scene)
+        ours = [sys.executable, "-m", "etmvs_cli", "depth", str(scene), "--out", str(out), "--weights",
+                str(args.weights), "--views", "0", "--num-views", str(args.num_views), "--max-width",
+                str(args.max_width), "--max-height", str(args.max_height), "--device", args.device, "--overwrite"]
+        theirs = [sys.executable, str(BASELINE / "depth_once.py"), str(scene.parent), scene.name, "0",
+                  str(args.num_views), str(args.max_height), str(args.max_width), str(args.weights), str(theirs_pfm)]
+        print(f"machine: {machine_line()}")
+        print(f"scene: dino upsampled to 1280 x 960, limit {args.max_width} x {args.max_height}, "
+              f"{args.num_views} views, view 0, device {args.device}")
+        ours_runs, theirs_runs = alternate(ours, theirs, args.repeats, "depth")
+        ours_depth = read_pfm(out / "depth_est" / "00000000.pfm")
+        theirs_depth = read_pfm(theirs_pfm)
+        height, width = ours_depth.shape
+        summarise(ours_runs, theirs_runs, f"etmvs depth, one view at {width} x {height} (network input), whole process")
+        if ours_depth.shape == theirs_depth.shape:
+            agree = np.abs(ours_depth - theirs_depth) <= 1e-4 * np.abs(theirs_depth)
+            print(f"  depth within 1e-4 relative of the authors': {agree.mean() * 100:.3f} % of pixels")
+        else:
+            print(f"  depth maps differ in size: {ours_depth.shape} vs {theirs_depth.shape}")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
