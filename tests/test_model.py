@@ -52,8 +52,31 @@ def test_fixture_stage1_exact(trained, fixture_outputs):
     np.testing.assert_allclose(first.probability[0].numpy(), io["stage1_attn_weight"], rtol=0, atol=1e-4)
 
 
+@pytest.fixture(scope="module")
+def folded_outputs(trained, fixture_inputs):
+    """The same forward pass by the network as ``etmvs depth`` runs it (batch norm folded)."""
+    from etmvs_cli.model.inference import prepare_for_inference
+
+    ckpt, _ = trained
+    model = prepare_for_inference(load_checkpoint(ckpt))
+    with torch.inference_mode():
+        return model(*fixture_inputs)
+
+
 @pytest.mark.slow
 def test_fixture_every_stage_depth_and_confidence(trained, fixture_outputs):
+    _assert_every_stage_matches(trained, fixture_outputs)
+
+
+@pytest.mark.slow
+def test_fixture_every_stage_with_batch_norm_folded(trained, folded_outputs):
+    _assert_every_stage_matches(trained, folded_outputs)
+    np.testing.assert_allclose(folded_outputs[0].probability[0].numpy(), trained[1]["stage1_attn_weight"],
+                               rtol=0, atol=1e-4)
+
+
+def _assert_every_stage_matches(trained, fixture_outputs):
+    """FIXTURES.md's tolerances: every stage's depth within 1e-4 relative on 99.5% of pixels, ..."""
     _, io = trained
     height, width = io["imgs"].shape[-2:]
     for stage, out in enumerate(fixture_outputs, start=1):
@@ -290,42 +313,50 @@ def test_eval_forward_without_transformer_is_deterministic_and_consistent():
     assert torch.equal(first[-1].confidence, first[-1].probability.max(1)[0])
 
 
-def _plain_and_lean(reference_state):
+def _plain_and_lean(reference_state, lean_model=None):
     images, proj, dmin, dmax = _toy_batch(128, 192, views=3)
     model = load_checkpoint({"model": reference_state})
     labels = _row_labels(3, 16, 24)
     with torch.enable_grad():
         plain = model(images, proj, dmin, dmax, epipolar_labels=labels)
     with torch.inference_mode():
-        lean = model(images, proj, dmin, dmax, epipolar_labels=labels)
+        lean = (lean_model or model)(images, proj, dmin, dmax, epipolar_labels=labels)
     return plain, lean
 
 
-def test_chunked_inference_is_bit_identical_to_the_plain_path(monkeypatch, reference_state):
-    """Warping in chunks of planes, transposed / 1x1x1 convolutions in slabs, and the
-    full-resolution FPN level in bands of 64 rows give the plain (autograd) path's bits."""
+def test_chunked_inference_is_bit_identical_to_unchunked_inference(monkeypatch, reference_state):
+    """Warping in chunks of planes, oneDNN / transposed convolutions in slabs, and the
+    full-resolution FPN level in bands of 64 rows give the bits of the same inference path
+    run on whole tensors."""
     from etmvs_cli.model import cost_volume, features, regularizer
 
+    monkeypatch.setattr(regularizer, "SLAB_BYTES", 1 << 40)
+    monkeypatch.setattr(cost_volume, "WARP_BUDGET_BYTES", 1 << 40)
+    monkeypatch.setattr(features, "BAND_BYTES", 1 << 40)
+    _, whole = _plain_and_lean(reference_state)
     monkeypatch.setattr(regularizer, "SLAB_BYTES", 4096)
     monkeypatch.setattr(cost_volume, "WARP_BUDGET_BYTES", 4096)
     monkeypatch.setattr(features, "BAND_BYTES", 64 * 64 * 192 * 4)  # two bands of 64 rows
-    plain, lean = _plain_and_lean(reference_state)
-    for a, b in zip(plain, lean):
+    _, chunked = _plain_and_lean(reference_state)
+    for a, b in zip(whole, chunked):
         assert torch.equal(a.depth, b.depth)
         assert torch.equal(a.probability, b.probability)
         assert torch.equal(a.confidence, b.confidence)
 
 
-def test_tiny_workspaces_stay_within_rounding_of_the_plain_path(monkeypatch, reference_state):
-    """Even 1-row GEMM slabs and 8-row bands (where MKL / oneDNN may sum in another order) only
-    move probabilities by float rounding."""
+@pytest.mark.parametrize("folded", [False, True], ids=["eval", "batch-norm-folded"])
+def test_inference_stays_within_rounding_of_the_plain_path(monkeypatch, reference_state, folded):
+    """The inference kernels (oneDNN, channel products, 1-row GEMM slabs, 8-row bands) and
+    batch norm folded into the convolutions only move probabilities by float rounding."""
     from etmvs_cli.model import cost_volume, features, regularizer
+    from etmvs_cli.model.inference import prepare_for_inference
 
     monkeypatch.setattr(regularizer, "COLUMN_BUDGET_BYTES", 4096)
     monkeypatch.setattr(regularizer, "SLAB_BYTES", 4096)
     monkeypatch.setattr(cost_volume, "WARP_BUDGET_BYTES", 4096)
     monkeypatch.setattr(features, "BAND_BYTES", 4096)
-    plain, lean = _plain_and_lean(reference_state)
+    lean_model = prepare_for_inference(load_checkpoint({"model": reference_state})) if folded else None
+    plain, lean = _plain_and_lean(reference_state, lean_model)
     for a, b in zip(plain, lean):
         assert torch.allclose(a.probability, b.probability, rtol=0, atol=1e-5)
         assert torch.eq(a.depth, b.depth).float().mean() >= 0.99

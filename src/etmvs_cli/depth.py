@@ -90,12 +90,13 @@ def view_is_done(out_dir: Path, view: int) -> bool:
 
 
 def load_model(options: DepthOptions, device: torch.device) -> torch.nn.Module:
-    """The network with the chosen weights, in eval mode on ``device``."""
+    """The network with the chosen weights on ``device``, prepared for inference (batch norm folded)."""
     from etmvs_cli.model import ETMVSNet, load_checkpoint
+    from etmvs_cli.model.inference import prepare_for_inference
 
     model = ETMVSNet(ndepths=tuple(options.ndepths), depth_ratios=tuple(options.depth_ratios))
     model = load_checkpoint(resolve_weights(options.weights), model=model)
-    return model.to(device).eval()
+    return prepare_for_inference(model).to(device)
 
 
 def predict(model: torch.nn.Module, views: ViewSet, device: torch.device) -> tuple[np.ndarray, np.ndarray]:

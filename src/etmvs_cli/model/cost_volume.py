@@ -81,7 +81,14 @@ def group_correlation(ref_features: Tensor, warped: Tensor, groups: int) -> Tens
     batch, channels, num_depths, height, width = warped.shape
     per_group = channels // groups
     ref = ref_features.reshape(batch, groups, per_group, 1, height, width)
-    return (warped.reshape(batch, groups, per_group, num_depths, height, width) * ref).mean(2)
+    warped = warped.reshape(batch, groups, per_group, num_depths, height, width)
+    if torch.is_grad_enabled():
+        return (warped * ref).mean(2)
+    # at inference: the same sum channel by channel, without a (B, G, C/G, D, H, W) product
+    out = warped[:, :, 0] * ref[:, :, 0]
+    for channel in range(1, per_group):
+        out.addcmul_(warped[:, :, channel], ref[:, :, channel])
+    return out.div_(per_group)
 
 
 def view_weight(cost: Tensor, channels: int) -> Tensor:
@@ -157,7 +164,7 @@ def build_cost_volume(ref_features: Tensor, src_features: Sequence[Tensor] | Ten
             weighted_sum = weighted_sum + weight.unsqueeze(1) * cost
         else:
             weight_sum += weight
-            weighted_sum += weight.unsqueeze(1) * cost
+            weighted_sum.addcmul_(weight.unsqueeze(1), cost)
         del cost, weight
     assert weighted_sum is not None and weight_sum is not None
     if torch.is_grad_enabled():

@@ -127,10 +127,11 @@ class EpipolarAttentionLayer(nn.Module):
             (L_s, N, C).
         """
         query = src + src_position
-        attended = self.self_attention(query, query, value=src, key_padding_mask=src_padding)[0]
+        # need_weights=False: no head-averaged weight matrix, and PyTorch's fused attention kernel
+        attended = self.self_attention(query, query, value=src, key_padding_mask=src_padding, need_weights=False)[0]
         src = self.norm_self(src + self.dropout(attended))
         attended = self.cross_attention(src + src_position, ref + ref_position, value=ref,
-                                        key_padding_mask=ref_padding)[0]
+                                        key_padding_mask=ref_padding, need_weights=False)[0]
         src = self.norm_cross(src + self.dropout(attended))
         update = self.feedforward_out(self.dropout(F.relu(self.feedforward_in(src))))
         return self.norm_feedforward(src + self.dropout(update))

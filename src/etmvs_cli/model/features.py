@@ -143,14 +143,18 @@ class FeaturePyramid(nn.Module):
         """
         per_stage: list[list[Tensor]] = [[] for _ in STAGE_CHANNELS]
         ref_coarse: Tensor | None = None
+        # oneDNN's 2D convolutions run 2-3x faster on channels-last maps on the CPU (no layout
+        # reorder around each one); the stage features are handed on in the usual layout
+        layout = torch.channels_last if images.device.type == "cpu" and not torch.is_grad_enabled() \
+            else torch.contiguous_format
         for view in range(images.shape[1]):
-            levels = list(self.encode(images[:, view]))
+            levels = list(self.encode(images[:, view].contiguous(memory_format=layout)))
             if view == 0:
                 ref_coarse = levels[3]
             elif epipolar_labels is not None:
                 ref_labels, src_labels = epipolar_labels[view - 1]
                 levels[3] = self.epipolar_transformer(ref_coarse, levels[3], ref_labels, src_labels)
             for stage, feature in enumerate(self.decode(*levels)):
-                per_stage[stage].append(feature)
+                per_stage[stage].append(feature.contiguous())
             del levels
         return per_stage

@@ -52,17 +52,18 @@ def _uses_unfold_kernel(x: Tensor, conv: nn.Conv3d) -> bool:
 
 
 def conv3d_bounded(x: Tensor, conv: nn.Conv3d) -> Tensor:
-    """``conv(x)`` with a bounded workspace, at inference on the CPU.
+    """``conv(x)`` with a bounded workspace and the fastest CPU kernel, at inference on the CPU.
 
-    - Where PyTorch would run its unfold-and-GEMM kernel with more than ``COLUMN_BUDGET_BYTES``
-      of columns, the same kernel runs on slabs of output planes (and rows, if one plane is too
-      big), each cut from the zero-padded input with its halo. Every output is the same dot
-      product; MKL sums it in the same order except for shapes where it splits the reduction
-      across threads, where the result moves by float rounding (as PyTorch's own result does
-      with the thread count).
-    - A 1x1x1 convolution above ``SLAB_BYTES`` otherwise (oneDNN, whose plain-layout path
-      reorders the whole input) runs on slabs of columns (the last axis), which leaves
-      PyTorch's kernel choice and each voxel's sum unchanged.
+    - A 1x1x1 convolution is a matrix product over the channels (no layout reorder, no slabs).
+    - Otherwise oneDNN runs it (``mkldnn_convolution``), also for the shapes where PyTorch
+      would pick its unfold-and-GEMM kernel (3x slower there); a convolution whose kernel is
+      one plane deep (the (1, 3, 3) ones) runs on slabs of at most ``SLAB_BYTES`` of input
+      planes, since each output plane only sees its own input plane.
+    - Where oneDNN is not built in, PyTorch's unfold-and-GEMM kernel with at most
+      ``COLUMN_BUDGET_BYTES`` of columns (slabs of output planes / rows).
+
+    Each output is the same dot product in every case; the kernels sum it in different orders,
+    so results move by float rounding from ``conv(x)``.
 
     Args:
         x: (B, C_in, D, H, W).
@@ -72,17 +73,43 @@ def conv3d_bounded(x: Tensor, conv: nn.Conv3d) -> Tensor:
     """
     if torch.is_grad_enabled() or x.device.type != "cpu" or conv.groups != 1 or tuple(conv.dilation) != (1, 1, 1):
         return conv(x)
+    if tuple(conv.kernel_size) == (1, 1, 1) and tuple(conv.stride) == (1, 1, 1) and tuple(conv.padding) == (0, 0, 0):
+        return _channel_product(x, conv)
+    if x.dtype == torch.float32 and torch.backends.mkldnn.is_available():
+        return _onednn_conv(x, conv)
     if _uses_unfold_kernel(x, conv):
         return _unfold_conv_in_slabs(x, conv)
-    if tuple(conv.kernel_size) == (1, 1, 1) and tuple(conv.stride) == (1, 1, 1) \
-            and x.numel() * x.element_size() > SLAB_BYTES:
-        column_bytes = x.element_size() * x.shape[0] * x.shape[1] * x.shape[2] * x.shape[3]
-        step = max(1, SLAB_BYTES // column_bytes)
-        out = x.new_empty((x.shape[0], conv.out_channels) + tuple(x.shape[2:]))
-        for first in range(0, x.shape[4], step):
-            out[..., first:first + step] = conv(x[..., first:first + step])
-        return out
     return conv(x)
+
+
+def _channel_product(x: Tensor, conv: nn.Conv3d) -> Tensor:
+    """A 1x1x1 convolution as ``W @ x`` over the channel axis: (B, C_in, D, H, W) -> (B, C_out, D, H, W)."""
+    batch, channels = x.shape[:2]
+    weight = conv.weight.reshape(conv.out_channels, channels)
+    out = torch.matmul(weight, x.reshape(batch, channels, -1))
+    if conv.bias is not None:
+        out += conv.bias.reshape(1, -1, 1)
+    return out.reshape((batch, conv.out_channels) + tuple(x.shape[2:]))
+
+
+def _onednn_conv(x: Tensor, conv: nn.Conv3d) -> Tensor:
+    """``conv(x)`` by oneDNN; planar kernels (depth 1, no depth stride or padding) in slabs of input planes."""
+    def run(part: Tensor) -> Tensor:
+        return torch.ops.aten.mkldnn_convolution(part, conv.weight, conv.bias, list(conv.padding),
+                                                 list(conv.stride), list(conv.dilation), conv.groups)
+
+    planar = conv.kernel_size[0] == 1 and conv.stride[0] == 1 and conv.padding[0] == 0
+    plane_bytes = x.element_size() * x.shape[0] * x.shape[1] * x.shape[3] * x.shape[4]
+    planes = max(1, SLAB_BYTES // plane_bytes)
+    if not planar or planes >= x.shape[2]:
+        return run(x)
+    out = None
+    for first in range(0, x.shape[2], planes):
+        part = run(x[:, :, first:first + planes])
+        if out is None:
+            out = part.new_empty(part.shape[:2] + (x.shape[2],) + part.shape[3:])
+        out[:, :, first:first + planes] = part
+    return out
 
 
 def _unfold_conv_in_slabs(x: Tensor, conv: nn.Conv3d) -> Tensor:
