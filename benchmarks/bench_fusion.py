@@ -1,146 +1,45 @@
-"""Fusion speed: ``etmvs_cli.fusion`` against a straightforward per-view NumPy + cv2.remap
-implementation of the same dynamic-check rule, in the same process, on the same workspace.
+"""``etmvs fuse`` against the authors' fusion: whole process, default options, side by side.
 
-Workspaces: the reference fixture (16 views at 320 x 240, when ``../shared`` is beside the
-checkout) and a synthetic DTU-sized one generated in a temporary folder (49 views at
-1152 x 864, 10 sources each, by default; ``--views`` makes it smaller).
+A DTU-sized workspace (16 views at 1152 x 864, 10 sources each by default) generated in a
+temporary folder: a sphere on a disc seen by a ring of cameras, ray-cast depth maps with noise,
+2 % outliers and wrong depths off the object, random confidences (higher on the object). Each
+run is a fresh process, as a user runs it: ``etmvs fuse WS --out c.ply`` with its default
+options against ``../shared/baseline/fuse_once.py WS out.ply``, alternating ``--repeats`` times
+each. Printed: every time, the median of the per-pair ratios, the peak resident memory of both,
+and how far the two clouds agree (point counts; share of points within 1e-5 of the other cloud).
 
-    python benchmarks/bench_fusion.py                   # fixture + 49-view synthetic scan
-    python benchmarks/bench_fusion.py --views 12        # quicker
-    python benchmarks/bench_fusion.py --threads 2 --device cuda
+    python benchmarks/bench_fusion.py                  # 16 views at 1152 x 864, 3 runs each
+    python benchmarks/bench_fusion.py --views 8 --width 576 --height 432 --repeats 2   # quicker
 
-Both sides run with the malloc settings the ``etmvs`` command applies at start-up
-(``etmvs_cli.heap.reuse_freed_memory``: freed blocks are reused instead of page-faulted in
-again); ``--plain-malloc`` leaves glibc's defaults.
-
-Timed: the consistency checks and the back-projection of every view, from files to points in
-memory (both sides read the same files). Normal estimation and PLY writing are timed on their
-own. The points of both sides are compared: count, and the share of points of each cloud within
-1e-5 of a point of the other.
+Exits 0 with a reason when ``../shared/baseline`` is absent.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
-import os
 import sys
 import tempfile
 import time
 from pathlib import Path
 
+import cv2
+import numpy as np
+from scipy.spatial import cKDTree
 
-def _set_threads(threads: int) -> None:
-    # Before numpy / torch / cv2 load their thread pools. PASSIVE: threads sleep instead of
-    # spinning when they wait, which matters on a machine whose cores are shared.
-    for name in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
-        os.environ[name] = str(threads)
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from side_by_side import BASELINE, alternate, baseline_missing_reason, machine_line, summarise  # noqa: E402
 
+from etmvs_cli.io.mvsnet import CamFile, PairEntry, write_cam, write_pair, write_pfm  # noqa: E402
+from etmvs_cli.io.ply import read_ply  # noqa: E402
 
-def _parse() -> argparse.Namespace:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--views", type=int, default=49, help="views of the synthetic scan (49 like DTU)")
-    parser.add_argument("--width", type=int, default=1152)
-    parser.add_argument("--height", type=int, default=864)
-    parser.add_argument("--sources", type=int, default=10, help="pair.txt sources per view")
-    parser.add_argument("--threads", type=int, default=2, help="CPU threads for both sides")
-    parser.add_argument("--device", default="cpu", help="device of etmvs_cli.fusion (cpu, cuda, auto)")
-    parser.add_argument("--skip-fixture", action="store_true")
-    parser.add_argument("--skip-normals", action="store_true", help="do not time normal estimation")
-    parser.add_argument("--plain-malloc", action="store_true",
-                        help="keep glibc's malloc defaults instead of the etmvs command's settings")
-    parser.add_argument("--workers", type=int, default=0, help="views fused at once by etmvs (0: automatic)")
-    return parser.parse_args()
+SPHERE_CENTRE, SPHERE_RADIUS, DISC_RADIUS = np.array([0.0, 0.0, 0.6]), 0.6, 1.5
 
 
-ARGS = _parse() if __name__ == "__main__" else None
-if ARGS is not None:
-    _set_threads(ARGS.threads)
-
-import cv2  # noqa: E402
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-from scipy.spatial import cKDTree  # noqa: E402
-
-from etmvs_cli.fusion import FusionOptions, fuse_cloud  # noqa: E402
-from etmvs_cli.fusion.normals import estimate_normals  # noqa: E402
-from etmvs_cli.heap import reuse_freed_memory  # noqa: E402
-from etmvs_cli.io.mvsnet import (  # noqa: E402
-    CamFile, PairEntry, read_cam, read_pair, read_pfm, write_cam, write_pair, write_pfm,
-)
-from etmvs_cli.io.ply import write_ply  # noqa: E402
-
-FIXTURE = Path(__file__).resolve().parents[1].parent / "shared" / "reference" / "fixtures" / "fusion_dino"
-
-
-# --------------------------------------------------------------------------------------------
-# Baseline: the dynamic check written the straightforward way, one source at a time.
-# --------------------------------------------------------------------------------------------
-def _baseline_round_trip(depth_ref, k_ref, e_ref, depth_src, k_src, e_src):
-    height, width = depth_ref.shape
-    x_ref, y_ref = np.meshgrid(np.arange(width), np.arange(height))
-    x_ref, y_ref = x_ref.reshape(-1), y_ref.reshape(-1)
-    xyz_ref = np.linalg.inv(k_ref) @ (np.vstack((x_ref, y_ref, np.ones_like(x_ref))) * depth_ref.reshape(-1))
-    xyz_src = (e_src @ np.linalg.inv(e_ref)) @ np.vstack((xyz_ref, np.ones_like(x_ref)))
-    image = k_src @ xyz_src[:3]
-    xy_src = image[:2] / image[2:3]
-    x_src = xy_src[0].reshape(height, width).astype(np.float32)
-    y_src = xy_src[1].reshape(height, width).astype(np.float32)
-    sampled = cv2.remap(depth_src, x_src, y_src, interpolation=cv2.INTER_LINEAR)
-    xyz_src = np.linalg.inv(k_src) @ (np.vstack((xy_src, np.ones_like(x_ref))) * sampled.reshape(-1))
-    xyz_back = (e_ref @ np.linalg.inv(e_src)) @ np.vstack((xyz_src, np.ones_like(x_ref)))
-    depth_back = xyz_back[2].reshape(height, width).astype(np.float32)
-    image = k_ref @ xyz_back[:3]
-    xy_back = image[:2] / image[2:3]
-    return (depth_back, xy_back[0].reshape(height, width).astype(np.float32),
-            xy_back[1].reshape(height, width).astype(np.float32))
-
-
-def baseline_fuse(workspace: Path, conf_threshold: float = 0.55) -> tuple[np.ndarray, list[int]]:
-    """Dynamic-check fusion, per view, per source, NumPy + cv2.remap -> (points (N, 3), per-view counts)."""
-    points, counts = [], []
-    for entry in read_pair(workspace / "pair.txt"):
-        cam_ref = read_cam(workspace / "cams" / f"{entry.ref:08d}_cam.txt")
-        depth_ref = read_pfm(workspace / "depth_est" / f"{entry.ref:08d}.pfm")
-        confidence = read_pfm(workspace / "confidence" / f"{entry.ref:08d}.pfm")
-        height, width = depth_ref.shape
-        x_ref, y_ref = np.meshgrid(np.arange(width), np.arange(height))
-        level_counts = [0] * 10
-        used_count, reprojected = 0, []
-        for src in entry.sources:
-            cam_src = read_cam(workspace / "cams" / f"{src:08d}_cam.txt")
-            depth_src = read_pfm(workspace / "depth_est" / f"{src:08d}.pfm")
-            depth_back, x_back, y_back = _baseline_round_trip(
-                depth_ref, cam_ref.intrinsic, cam_ref.extrinsic, depth_src, cam_src.intrinsic, cam_src.extrinsic)
-            dist = np.sqrt((x_back - x_ref) ** 2 + (y_back - y_ref) ** 2)
-            rel = np.abs(depth_back - depth_ref) / depth_ref
-            for i in range(1, 11):
-                mask = np.logical_and(dist < i / 2, rel < np.log10(max(i, 1.05)) / 1000)
-                level_counts[i - 1] = level_counts[i - 1] + mask.astype(np.int32)
-            depth_back[~mask] = 0
-            used_count = used_count + mask.astype(np.int32)
-            reprojected.append(depth_back)
-        averaged = (sum(reprojected) + depth_ref) / (used_count + 1)
-        keep_own = confidence > 0.75
-        averaged[keep_own] = depth_ref[keep_own]
-        geometric = np.zeros_like(depth_ref, dtype=bool)
-        for i in range(1, 11):
-            geometric |= level_counts[i - 1] >= i
-        final = geometric & (confidence > conf_threshold) & (depth_ref > 0)
-        x, y, depth = x_ref[final], y_ref[final], averaged[final]
-        xyz = np.linalg.inv(cam_ref.intrinsic) @ (np.vstack((x, y, np.ones_like(x))) * depth)
-        world = np.linalg.inv(cam_ref.extrinsic) @ np.vstack((xyz, np.ones_like(x)))
-        points.append(world[:3].T.astype(np.float32))
-        counts.append(int(final.sum()))
-    return np.concatenate(points), counts
-
-
-# --------------------------------------------------------------------------------------------
-# A synthetic DTU-like scan: a sphere on a disc, seen by a ring of cameras.
-# --------------------------------------------------------------------------------------------
 def make_synthetic_workspace(root: Path, views: int, width: int, height: int, sources: int,
                              seed: int = 0) -> None:
+    """Write the test-output layout (cams/, images/, depth_est/, confidence/, pair.txt) of the
+    sphere-on-a-disc scan under ``root``: ``views`` cameras on a ring, ``sources`` each."""
     rng = np.random.default_rng(seed)
     focal = 1.2 * width
     intrinsic = np.array([[focal, 0, width / 2 - 0.3], [0, focal, height / 2 + 0.2], [0, 0, 1]])
@@ -180,17 +79,17 @@ def make_synthetic_workspace(root: Path, views: int, width: int, height: int, so
         centre = centres[v]
         depth = np.full((height, width), np.inf)
         # sphere of radius 0.6 at (0, 0, 0.6)
-        oc = centre - np.array([0.0, 0.0, 0.6])
+        oc = centre - SPHERE_CENTRE
         a = np.einsum("ihw,ihw->hw", rays, rays)
         b = 2 * np.einsum("i,ihw->hw", oc, rays)
-        c = oc @ oc - 0.36
+        c = oc @ oc - SPHERE_RADIUS**2
         disc = b * b - 4 * a * c
         hit = disc > 0
         t_sphere = np.where(hit, (-b - np.sqrt(np.where(hit, disc, 0))) / (2 * a), np.inf)
         depth = np.minimum(depth, np.where(t_sphere > 0, t_sphere, np.inf))
         # ground disc z = 0 of radius 1.5
         t_plane = -centre[2] / rays[2]
-        on_disc = (t_plane > 0) & (np.hypot(centre[0] + t_plane * rays[0], centre[1] + t_plane * rays[1]) < 1.5)
+        on_disc = (t_plane > 0) & (np.hypot(centre[0] + t_plane * rays[0], centre[1] + t_plane * rays[1]) < DISC_RADIUS)
         depth = np.minimum(depth, np.where(on_disc, t_plane, np.inf))
         surface = np.isfinite(depth)
         depth = np.where(surface, depth * (1 + rng.normal(0, 2e-4, depth.shape)), rng.uniform(2.0, 4.0, depth.shape))
@@ -205,80 +104,47 @@ def make_synthetic_workspace(root: Path, views: int, width: int, height: int, so
         cv2.imwrite(str(root / "images" / f"{v:08d}.jpg"), image)
 
 
-# --------------------------------------------------------------------------------------------
-def _agreement(ours: np.ndarray, ours_counts: list[int], theirs: np.ndarray, theirs_counts: list[int],
-               tolerance: float = 1e-5) -> tuple[float, float]:
-    """Share of each cloud's points within ``tolerance`` of the other's, view by view."""
-    near_ours = near_theirs = 0
-    ours_views = np.split(ours.astype(np.float64), np.cumsum(ours_counts)[:-1])
-    theirs_views = np.split(theirs.astype(np.float64), np.cumsum(theirs_counts)[:-1])
-    for a, b in zip(ours_views, theirs_views):
-        if len(a) and len(b):
-            near_ours += int((cKDTree(b).query(a, distance_upper_bound=tolerance)[0] < tolerance).sum())
-            near_theirs += int((cKDTree(a).query(b, distance_upper_bound=tolerance)[0] < tolerance).sum())
-    return near_ours / max(len(ours), 1), near_theirs / max(len(theirs), 1)
+def cloud_agreement(ours: np.ndarray, theirs: np.ndarray, tolerance: float = 1e-5) -> tuple[float, float]:
+    """Share of each cloud's points within ``tolerance`` of a point of the other."""
+    near_ours = cKDTree(theirs).query(ours, distance_upper_bound=tolerance)[0] < tolerance
+    near_theirs = cKDTree(ours).query(theirs, distance_upper_bound=tolerance)[0] < tolerance
+    return float(near_ours.mean()), float(near_theirs.mean())
 
 
-def _timed(function):
-    """(result, wall seconds, CPU seconds of this process)."""
-    wall, cpu = time.perf_counter(), time.process_time()
-    result = function()
-    if torch.cuda.is_available():
-        torch.cuda.synchronize()
-    return result, time.perf_counter() - wall, time.process_time() - cpu
-
-
-def run(name: str, workspace: Path, args: argparse.Namespace) -> None:
-    options = FusionOptions(device=args.device, normals="none", workers=args.workers)
-    fuse_cloud(workspace, FusionOptions(device=args.device, views=[0], normals="none"))  # warm-up
-    # ours before and after the baseline (twice), best of the three: the machine's load drifts,
-    # and the baseline's one long run averages over it
-    cloud, ours_s, ours_cpu = _timed(lambda: fuse_cloud(workspace, options))
-    (base_points, base_counts), base_s, base_cpu = _timed(lambda: baseline_fuse(workspace))
-    for _ in range(2):
-        _, again_s, again_cpu = _timed(lambda: fuse_cloud(workspace, options))
-        if again_s < ours_s:
-            ours_s, ours_cpu = again_s, again_cpu
-
-    share_ours, share_base = _agreement(cloud.points, [v.points for v in cloud.views], base_points, base_counts)
-    views = len(cloud.views)
-    print(f"\n{name}: {views} views of {cloud.views[0].width} x {cloud.views[0].height}, "
-          f"{cloud.views[0].sources} sources each")
-    print(f"  baseline (NumPy + cv2.remap)  {base_s:8.2f} s wall {base_cpu:8.2f} s CPU  "
-          f"{base_s / views * 1000:7.1f} ms/view  {len(base_points)} points")
-    print(f"  etmvs fusion ({args.device:4s})        {ours_s:8.2f} s wall {ours_cpu:8.2f} s CPU  "
-          f"{ours_s / views * 1000:7.1f} ms/view  {cloud.num_points} points")
-    print(f"  speed-up                      {base_s / ours_s:8.1f} x wall {base_cpu / ours_cpu:6.1f} x CPU")
-    print(f"  points: count difference {cloud.num_points - len(base_points):+d} "
-          f"({(cloud.num_points - len(base_points)) / max(len(base_points), 1) * 100:+.4f} %), "
-          f"within 1e-5: ours->baseline {share_ours * 100:.4f} %, baseline->ours {share_base * 100:.4f} %")
-    if not args.skip_normals:
-        with_depth_normals = FusionOptions(device=args.device, normals="depth", workers=args.workers)
-        _, depth_normals_s, _ = _timed(lambda: fuse_cloud(workspace, with_depth_normals))
-        normals, open3d_s, _ = _timed(lambda: estimate_normals(cloud.points, cloud.viewpoints))
-        with tempfile.TemporaryDirectory() as tmp:
-            _, write_s, _ = _timed(lambda: write_ply(Path(tmp) / "cloud.ply", cloud.points, colors=cloud.colors,
-                                                     normals=normals))
-        print(f"  normals: open3d 20-NN {open3d_s:.2f} s after fusion; from depth maps: fusion with them "
-              f"{depth_normals_s:.2f} s in all; PLY write {write_s:.2f} s")
-
-
-def main(args: argparse.Namespace) -> None:
-    torch.set_num_threads(args.threads)
-    cv2.setNumThreads(args.threads)
-    malloc = "glibc defaults" if args.plain_malloc else "etmvs settings"
-    if not args.plain_malloc:
-        reuse_freed_memory()
-    print(f"threads {args.threads}, torch {torch.__version__}, OpenCV {cv2.__version__}, device {args.device}, "
-          f"malloc {malloc}, workers {args.workers or 'auto'}")
-    if not args.skip_fixture and FIXTURE.is_dir():
-        run("fixture fusion_dino", FIXTURE, args)
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--views", type=int, default=16)
+    parser.add_argument("--width", type=int, default=1152)
+    parser.add_argument("--height", type=int, default=864)
+    parser.add_argument("--sources", type=int, default=10, help="pair.txt sources per view")
+    parser.add_argument("--repeats", type=int, default=3, help="runs of each side (alternating)")
+    parser.add_argument("--keep", type=Path, help="generate the workspace here and keep it")
+    args = parser.parse_args()
+    reason = baseline_missing_reason()
+    if reason is not None:
+        print(f"skipped: {reason}")
+        return 0
     with tempfile.TemporaryDirectory(prefix="bench_fusion_") as tmp:
-        started = time.perf_counter()
-        make_synthetic_workspace(Path(tmp), args.views, args.width, args.height, args.sources)
-        print(f"\n(synthetic workspace generated in {time.perf_counter() - started:.1f} s)")
-        run("synthetic scan", Path(tmp), args)
+        workspace = args.keep or Path(tmp) / "ws"
+        if not (workspace / "pair.txt").is_file():
+            started = time.perf_counter()
+            make_synthetic_workspace(workspace, args.views, args.width, args.height, args.sources)
+            print(f"(workspace generated in {time.perf_counter() - started:.1f} s)")
+        ours_ply, theirs_ply = Path(tmp) / "ours.ply", Path(tmp) / "theirs.ply"
+        ours = [sys.executable, "-m", "etmvs_cli", "fuse", str(workspace), "--out", str(ours_ply)]
+        theirs = [sys.executable, str(BASELINE / "fuse_once.py"), str(workspace), str(theirs_ply)]
+        print(f"machine: {machine_line()}")
+        print(f"workspace: {args.views} views at {args.width} x {args.height}, {args.sources} sources each; "
+              f"etmvs fuse with its default options")
+        ours_runs, theirs_runs = alternate(ours, theirs, args.repeats, "fuse")
+        summarise(ours_runs, theirs_runs, "etmvs fuse (default options) vs the authors' fusion, whole process")
+        ours_points = read_ply(ours_ply)["points"].astype(np.float64)
+        theirs_points = read_ply(theirs_ply)["points"].astype(np.float64)
+        share_ours, share_theirs = cloud_agreement(ours_points, theirs_points)
+        print(f"  points: etmvs {len(ours_points):,}, authors {len(theirs_points):,}; within 1e-5 of the other cloud: "
+              f"{share_ours * 100:.3f} % of ours, {share_theirs * 100:.3f} % of theirs")
+    return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main(ARGS))
+    sys.exit(main())

@@ -40,8 +40,8 @@ def fuse(
     max_rel_depth: Annotated[Optional[float], typer.Option(
         "--max-rel-depth", help="pcd: largest relative depth difference (default 0.001; MVSNet: 0.01).")] = None,
     normals: Annotated[str, typer.Option(
-        "--normals", help="open3d: plane fit to nearest points; depth: from the depth maps (faster on "
-                          "large scenes); none.")] = "open3d",
+        "--normals", help="depth: from each view's depth map (almost free); open3d: plane fit to the "
+                          "20 nearest fused points (smoother, minutes on millions of points); none.")] = "depth",
     mesh: Annotated[Optional[Path], typer.Option(
         "--mesh", help="Also write a Poisson mesh here (.ply, .obj, .off, .stl, .gltf or .glb).")] = None,
     mesh_depth: Annotated[int, typer.Option("--mesh-depth", help="Octree depth of the Poisson solve.")] = 9,

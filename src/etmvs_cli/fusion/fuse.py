@@ -55,9 +55,9 @@ class FusionOptions:
     - ``min_views``, ``max_reproj_px``, ``max_rel_depth``: the pcd rule (5, 0.25, 0.001; the
       original MVSNet rule is 3, 1, 0.01); not used by ``dynamic``.
     - ``keep_reference_above``: dynamic only, confidence above which a pixel keeps its own depth.
-    - ``normals``: ``"open3d"`` (plane fit to the ``normal_neighbours`` nearest fused points),
-      ``"depth"`` (from each view's depth map, much faster on large scenes) or ``"none"``;
-      meshing needs normals.
+    - ``normals``: ``"depth"`` (from each view's depth map, almost free), ``"open3d"`` (plane
+      fit to the ``normal_neighbours`` nearest fused points, minutes on a DTU-sized scan) or
+      ``"none"``; meshing needs normals.
     - ``save_masks``: write per-view mask PNGs (the geometric test then runs on every pixel).
     - ``workers``: reference views fused at the same time, each in its own thread with
       single-threaded tensor operations (0: one per PyTorch CPU thread, at most 4, on the CPU;
@@ -75,7 +75,7 @@ class FusionOptions:
     max_reproj_px: float | None = None
     max_rel_depth: float | None = None
     keep_reference_above: float | None = 0.75
-    normals: str = "open3d"
+    normals: str = "depth"
     normal_neighbours: int = 20
     save_masks: bool = False
     write_stats: bool = True

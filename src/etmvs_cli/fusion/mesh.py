@@ -10,13 +10,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import open3d as o3d
 
 from etmvs_cli.errors import EmptyResultError, InputError
 from etmvs_cli.io.atomic import atomic_path
 from etmvs_cli.io.ply import read_ply
+
+if TYPE_CHECKING:  # open3d takes seconds to import: only the meshing functions load it
+    import open3d as o3d
 
 MESH_SUFFIXES = (".ply", ".obj", ".off", ".stl", ".gltf", ".glb")
 
@@ -55,6 +58,8 @@ def poisson_mesh(points: np.ndarray, normals: np.ndarray, colors: np.ndarray | N
                  options: MeshOptions | None = None) -> tuple[o3d.geometry.TriangleMesh, int]:
     """Screened Poisson mesh of ``points`` (N, 3) with ``normals`` (N, 3) and optional ``colors``
     (N, 3) uint8 -> (mesh with per-vertex colours when given, number of vertices trimmed)."""
+    import open3d as o3d
+
     options = options or MeshOptions()
     options.validate()
     if len(points) < 4:
@@ -84,6 +89,8 @@ def poisson_mesh(points: np.ndarray, normals: np.ndarray, colors: np.ndarray | N
 
 def write_mesh(path: str | Path, mesh: o3d.geometry.TriangleMesh) -> None:
     """Write ``mesh`` atomically; the format follows the suffix (binary for PLY)."""
+    import open3d as o3d
+
     path = Path(path)
     if path.suffix.lower() not in MESH_SUFFIXES:
         raise InputError(f"mesh format must be one of {', '.join(MESH_SUFFIXES)}", path)

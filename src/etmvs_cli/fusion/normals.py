@@ -5,16 +5,16 @@ Two ways:
 - :func:`estimate_normals`: open3d's plane fit to the nearest fused points, its sign then
   chosen so that the normal faces the camera of the view the point came from. Uses every view's
   points together; costs a nearest-neighbour search (a few microseconds per point).
-- :func:`depth_map_normals`: from the view's own depth map, the cross product of the surface's
-  tangents along the image rows and columns (one-sided differences over ``step`` pixels, on the
-  side with the smaller depth jump, so that a depth edge does not bend the normal). Oriented by
-  construction, and about as cheap as the back-projection itself.
+- :func:`depth_map_normals` (the default of ``etmvs fuse``): from the view's own depth map, the
+  cross product of the surface's tangents along the image rows and columns (one-sided
+  differences over ``step`` pixels, on the side with the smaller depth jump, so that a depth
+  edge does not bend the normal). Oriented by construction, and about as cheap as the
+  back-projection itself.
 """
 
 from __future__ import annotations
 
 import numpy as np
-import open3d as o3d
 import torch
 from torch import Tensor
 
@@ -24,6 +24,8 @@ def estimate_normals(points: np.ndarray, viewpoints: np.ndarray, neighbours: int
 
     ``neighbours`` nearest points define each local plane (scale-free, so no radius to choose).
     """
+    import open3d as o3d  # imported here: only this way of estimating normals needs it
+
     points = np.asarray(points)
     if len(points) == 0:
         return np.zeros((0, 3), np.float32)
