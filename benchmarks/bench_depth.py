@@ -10,7 +10,8 @@ prints each against the baseline ``plain``:
   is enabled (as in training; parameters frozen so no graph is kept), which computes what the
   reference implementation computes, the way it computes it.
 
-All configurations give the same depth maps (checked here as well). Memory is the peak
+The depth maps of all configurations are compared (the inference kernels move results by
+float rounding, so ``same`` can be False for a few pixels). Memory is the peak
 resident-set growth during the call on CPU (sampled every 2 ms), ``torch.cuda.max_memory_allocated``
 on CUDA. Timings on a shared machine are noisy: each configuration is run ``--repeats`` times,
 interleaved, and the minimum is reported besides the first call; ``cpu s`` is the process CPU
@@ -45,12 +46,6 @@ from etmvs_cli.device import resolve_device
 from etmvs_cli.geometry.cameras import stage_projections
 from etmvs_cli.model import ETMVSNet, load_checkpoint
 from etmvs_cli.heap import reuse_freed_memory
-
-#: The reference implementation's forward pass on the 2-core development machine (CPU,
-#: 1152 x 832, 5 views): seconds and peak memory in MB, as measured there.
-REFERENCE_SECONDS = 9.97
-REFERENCE_PEAK_MB = 2000.0
-
 
 def ring_cameras(num_views: int, height: int, width: int) -> list[torch.Tensor]:
     """Per-stage projections (1, V, 2, 4, 4) of cameras 8 degrees apart on a ring around (0, 0, 5)."""
@@ -222,10 +217,7 @@ def main() -> None:
         print(f"{config:12s} {times[config][0]:8.2f} {best:8.2f} {cpu:7.2f} {peak:8.0f} "
               f"{min(times[baseline]) / best:9.2f} {min(cpu_times[baseline]) / cpu:6.2f} "
               f"{peak / max(max(peaks[baseline]), 1e-9):11.2f}  {sums[config] == sums[baseline]}")
-    if device.type == "cpu" and "lean" in configs and (args.height, args.width, args.views) == (832, 1152, 5):
-        print(f"reference implementation on the development machine: {REFERENCE_SECONDS} s, "
-              f"{REFERENCE_PEAK_MB:.0f} MB -> lean is {REFERENCE_SECONDS / min(times['lean']):.2f}x faster, "
-              f"{max(peaks['lean']) / REFERENCE_PEAK_MB:.2f}x the memory")
+    print("(against the authors' implementation: benchmarks/bench_depth_command.py, side by side)")
 
 
 if __name__ == "__main__":
