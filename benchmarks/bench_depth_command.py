@@ -24,9 +24,9 @@ import cv2
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from side_by_side import BASELINE, FIXTURES, alternate, baseline_missing_reason, machine_line, summarise  # noqa: E402
+from side_by_side import BASELINE, FIXTURES, alternate, baseline_missing_reason, machine_line, summarise
 
-from etmvs_cli.io.mvsnet import read_cam, read_pfm, write_cam  # noqa: E402
+from etmvs_cli.io.mvsnet import read_cam, read_pfm, write_cam
 
 
 def make_upsampled_scene(root: Path, scale: float = 2.0) -> None:

@@ -28,10 +28,10 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from side_by_side import BASELINE, alternate, baseline_missing_reason, machine_line, summarise  # noqa: E402
+from side_by_side import BASELINE, alternate, baseline_missing_reason, machine_line, summarise
 
-from etmvs_cli.io.mvsnet import CamFile, PairEntry, write_cam, write_pair, write_pfm  # noqa: E402
-from etmvs_cli.io.ply import read_ply  # noqa: E402
+from etmvs_cli.io.mvsnet import CamFile, PairEntry, write_cam, write_pair, write_pfm
+from etmvs_cli.io.ply import read_ply
 
 SPHERE_CENTRE, SPHERE_RADIUS, DISC_RADIUS = np.array([0.0, 0.0, 0.6]), 0.6, 1.5
 

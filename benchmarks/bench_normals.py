@@ -22,11 +22,11 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_fusion import DISC_RADIUS, SPHERE_CENTRE, SPHERE_RADIUS, make_synthetic_workspace  # noqa: E402
+from bench_fusion import DISC_RADIUS, SPHERE_CENTRE, SPHERE_RADIUS, make_synthetic_workspace
 
-from etmvs_cli.fusion import FusionOptions, fuse_cloud  # noqa: E402
-from etmvs_cli.fusion.mesh import MeshOptions, poisson_mesh  # noqa: E402
-from etmvs_cli.fusion.normals import estimate_normals  # noqa: E402
+from etmvs_cli.fusion import FusionOptions, fuse_cloud
+from etmvs_cli.fusion.mesh import MeshOptions, poisson_mesh
+from etmvs_cli.fusion.normals import estimate_normals
 
 
 def distance_to_surface(points: np.ndarray) -> np.ndarray:

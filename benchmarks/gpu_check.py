@@ -44,7 +44,7 @@ def _etmvs(*args: object) -> float:
     """Run ``python -m etmvs_cli ARGS`` in a fresh process; its wall seconds."""
     command = [sys.executable, "-m", "etmvs_cli", *map(str, args)]
     started = time.perf_counter()
-    done = subprocess.run(command, capture_output=True, text=True)
+    done = subprocess.run(command, capture_output=True, text=True, check=False)
     if done.returncode != 0:
         raise RuntimeError(f"{' '.join(command)} failed:\n{done.stderr[-2000:]}")
     return time.perf_counter() - started
@@ -165,7 +165,7 @@ def main() -> int:
         for step in steps + [check_fusion]:
             try:
                 rows += step(Path(tmp), args.device)
-            except Exception as exc:  # one failing check must not hide the others' figures
+            except Exception as exc:  # noqa: BLE001 (one failing check must not hide the others' figures)
                 rows.append(Row(step.__name__, f"error: {exc}".splitlines()[0][:120], False))
             print(f"  {rows[-1].check}: {rows[-1].value}", flush=True)
     width = max(len(r.check) for r in rows)

@@ -19,16 +19,16 @@ import time
 
 _STARTED_WALL, _STARTED_CPU = time.perf_counter(), time.process_time()
 
-import argparse  # noqa: E402
-import sys  # noqa: E402
-import tempfile  # noqa: E402
-from collections import defaultdict  # noqa: E402
-from pathlib import Path  # noqa: E402
+import argparse
+import sys
+import tempfile
+from collections import defaultdict
+from pathlib import Path
 
-import torch  # noqa: E402
+import torch
 
-from etmvs_cli.cli import app  # noqa: E402,F401  (what the command imports before it runs)
-from etmvs_cli.heap import reuse_freed_memory  # noqa: E402
+from etmvs_cli.cli import app  # noqa: F401  (what the command imports before it runs)
+from etmvs_cli.heap import reuse_freed_memory
 
 
 class Clock:
@@ -53,7 +53,7 @@ class Clock:
 
 def time_parts(model: torch.nn.Module) -> dict[str, list[float]]:
     """Wrap the network's parts so that each call adds its [wall, CPU] seconds to the result."""
-    import etmvs_cli.model.etmvsnet as etmvsnet
+    from etmvs_cli.model import etmvsnet
 
     totals: dict[str, list[float]] = defaultdict(lambda: [0.0, 0.0])
 

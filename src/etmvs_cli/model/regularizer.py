@@ -28,12 +28,14 @@ _PLANAR_PADDING = (0, 1, 1)
 _PLANAR_STRIDE = (1, 2, 2)
 
 
-#: PyTorch's unfold-and-GEMM 3D convolution ("slow_conv3d") unfolds its whole input into a
-#: (C_in * k, D' * H' * W') column buffer (0.5 GB for stage 4 at 1152 x 832). Above this many
-#: bytes of columns, :func:`conv3d_bounded` convolves slabs of output planes / rows instead.
+#: PyTorch's unfold-and-GEMM 3D convolution ("slow_conv3d"), used only where oneDNN is not
+#: built in, unfolds its whole input into a (C_in * k, D' * H' * W') column buffer (0.5 GB for
+#: stage 4 at 1152 x 832). Above this many bytes of columns, :func:`conv3d_bounded` convolves
+#: slabs of output planes / rows instead.
 COLUMN_BUDGET_BYTES = 96 << 20
-#: oneDNN-path 1x1x1 and transposed convolutions on inputs / outputs larger than this run in
-#: slabs of about this size (their plain-layout path reorders whole tensors, 3-4x the output).
+#: oneDNN planar convolutions on inputs larger than this, and transposed convolutions on outputs
+#: larger than this, run in slabs of about this size (oneDNN's plain-layout path reorders whole
+#: tensors, 3-4x the output).
 SLAB_BYTES = 48 << 20
 
 
