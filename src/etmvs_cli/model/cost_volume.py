@@ -2,7 +2,8 @@
 
 Every function keeps the reference's float32 operation order (the matrix products, the
 ``z == 0`` guard, the normalisation of sample coordinates, the running sums over views), since
-the depth maps of published checkpoints depend on those bits.
+the depth maps of published checkpoints depend on those bits; at inference the correlation
+and the view sums accumulate in place (fused multiply-adds), which moves them by rounding only.
 """
 
 from __future__ import annotations
