@@ -101,9 +101,9 @@ class FusionOptions:
     - ``first_level``, ``pixel_step``, ``relative_step``: dynamic only, see
       :class:`~etmvs_cli.fusion.dynamic.DynamicCheck` (1, 0.5 and None, DTU's rule; the
       Tanks and Temples presets set them per scene, see :data:`PRESETS`).
-    - ``normals``: ``"open3d"`` (plane fit to the ``normal_neighbours`` nearest fused points),
-      ``"depth"`` (from each view's depth map, much faster on large scenes) or ``"none"``;
-      meshing needs normals.
+    - ``normals``: ``"depth"`` (from each view's depth map, almost free), ``"open3d"`` (plane
+      fit to the ``normal_neighbours`` nearest fused points, minutes on a DTU-sized scan) or
+      ``"none"``; meshing needs normals.
     - ``save_masks``: write per-view mask PNGs (the geometric test then runs on every pixel).
     - ``workers``: reference views fused at the same time, each in its own thread with
       single-threaded tensor operations (0: one per PyTorch CPU thread, at most 4, on the CPU;
@@ -124,7 +124,7 @@ class FusionOptions:
     first_level: int = 1
     pixel_step: float = 0.5
     relative_step: float | None = None
-    normals: str = "open3d"
+    normals: str = "depth"
     normal_neighbours: int = 20
     save_masks: bool = False
     write_stats: bool = True
