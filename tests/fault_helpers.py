@@ -15,6 +15,7 @@ import numpy as np
 from etmvs_cli.io.atomic import is_temporary
 from etmvs_cli.io.mvsnet import PairEntry, read_cam, read_pair, read_pfm, write_cam, write_pair
 from etmvs_cli.io.ply import read_ply
+from etmvs_cli.io.trajectory import read_log
 
 #: network input of the tiny scene: 160 x 120 photos fit 128 x 128 as 128 x 64
 TINY = ["--max-width", "128", "--max-height", "128", "--num-views", "3", "--device", "cpu"]
@@ -67,6 +68,8 @@ def read_any(path: Path) -> None:
         import torch
 
         torch.load(path, weights_only=True)
+    elif suffix == ".log":
+        read_log(path)
     elif name == ".etmvs.lock" or suffix == ".txt":
         path.read_bytes()
     else:

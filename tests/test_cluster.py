@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 
 import pytest
+import torch
 
 from cli_helpers import assert_one_line_error, run_cli
 from etmvs_cli.depth import view_is_done
@@ -282,7 +283,9 @@ def test_a_killed_driver_leaves_a_workspace_a_rerun_finishes(ray_head, scene, re
 def test_an_error_on_a_worker_is_one_line_naming_its_file(ray_head, scene, tmp_path):
     address, _ = ray_head
     bogus = tmp_path / "weights.ckpt"
-    bogus.write_text("not a checkpoint")  # read by each worker as it starts
+    # a readable checkpoint (the driver reads its card) whose tensors do not fit the network: the
+    # workers find that out as they load it
+    torch.save({"model": {"not.a.layer": torch.zeros(1)}}, bogus)
     result = run_cli("depth", scene, "--out", tmp_path / "out", *DEPTH_ARGS, "--weights", bogus,
                      "--cluster", "ray", "--ray-address", address, *WORKER_ARGS)
     assert_one_line_error(result, "weights.ckpt")

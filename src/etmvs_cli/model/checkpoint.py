@@ -92,7 +92,9 @@ def from_reference_names(state_dict: Mapping[str, Tensor]) -> dict[str, Tensor]:
     return out
 
 
-def _read(path: Path, map_location: Any) -> Any:
+def read_checkpoint_file(path: Path, map_location: Any = "cpu") -> Any:
+    """What ``torch.load`` gives for ``path`` (tensors and containers only); :class:`CheckpointError`
+    naming the file when it is missing or not such a checkpoint."""
     if not path.is_file():
         raise CheckpointError(f"{path}: no such checkpoint file")
     try:
@@ -162,7 +164,7 @@ def load_checkpoint(path_or_state: str | os.PathLike | Mapping[str, Any], model:
         origin, content = "checkpoint", path_or_state
     else:
         origin = str(path_or_state)
-        content = _read(Path(path_or_state), map_location)
+        content = read_checkpoint_file(Path(path_or_state), map_location)
     stored = _state_dict_of(content, origin)
     check_state_dict_finite(stored, origin)
     state_dict = from_reference_names(stored)

@@ -11,8 +11,6 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import torch
-
 from etmvs_cli.io.atomic import write_text_atomic
 
 #: The record ``etmvs depth`` writes beside its depth maps.
@@ -26,8 +24,11 @@ def checkpoint_fusion_conf(card: dict | None) -> float | None:
 
 
 def read_card(checkpoint: str | Path) -> dict:
-    """The ``"etmvs"`` card of a checkpoint file (empty when it has none)."""
-    content = torch.load(checkpoint, map_location="cpu", weights_only=True)
+    """The ``"etmvs"`` card of a checkpoint file (empty when it has none); :class:`CheckpointError`
+    naming the file when it is not a checkpoint."""
+    from etmvs_cli.model.checkpoint import read_checkpoint_file
+
+    content = read_checkpoint_file(Path(checkpoint))
     card = content.get("etmvs") if isinstance(content, dict) else None
     return card if isinstance(card, dict) else {}
 
