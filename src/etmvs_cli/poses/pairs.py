@@ -93,7 +93,7 @@ def _root_sift(descriptors: np.ndarray) -> np.ndarray:
     return np.sqrt(data)
 
 
-def vlad_descriptors(descriptors: list[np.ndarray], num_words: int = 64, sample: int = 100_000,
+def vlad_descriptors(descriptors: list[np.ndarray], num_words: int = 64, sample: int = 50_000,
                      seed: int = 0) -> np.ndarray:
     """(n, num_words * 128) float32 unit VLAD vectors (Jegou et al. 2010), one per image.
 
@@ -112,7 +112,8 @@ def vlad_descriptors(descriptors: list[np.ndarray], num_words: int = 64, sample:
     num_words = max(1, min(num_words, len(training)))
     if len(training) == 0:
         return np.zeros((len(descriptors), 128), np.float32)
-    words, _ = kmeans2(training, num_words, iter=20, minit="++", seed=seed)
+    # seeded from random descriptors: k-means++ seeding costs more than the iterations here
+    words, _ = kmeans2(training, num_words, iter=15, minit="points", seed=seed)
     words = words.astype(np.float32)
     word_norms = (words**2).sum(axis=1)
     vlad = np.zeros((len(descriptors), num_words, 128), np.float32)
@@ -121,7 +122,10 @@ def vlad_descriptors(descriptors: list[np.ndarray], num_words: int = 64, sample:
             continue
         data = _root_sift(raw)
         nearest = np.argmin(word_norms[None, :] - 2 * data @ words.T, axis=1)
-        np.add.at(vlad[index], nearest, data - words[nearest])
+        members = np.zeros((num_words, len(data)), np.float32)
+        members[nearest, np.arange(len(data))] = 1.0
+        # sum over each word's descriptors of (descriptor - word), as two matrix products
+        vlad[index] = members @ data - members.sum(axis=1, keepdims=True) * words
     vlad = np.sign(vlad) * np.sqrt(np.abs(vlad))
     vlad /= np.maximum(np.linalg.norm(vlad, axis=2, keepdims=True), 1e-12)
     flat = vlad.reshape(len(descriptors), -1)
