@@ -31,7 +31,7 @@ import numpy as np
 
 from etmvs_cli.errors import ReconstructionError
 from etmvs_cli.geometry.alignment import pose_errors
-from etmvs_cli.poses.colmap import read_colmap_model
+from etmvs_cli.poses.colmap import colmap_logging, read_colmap_model
 from etmvs_cli.poses.options import SfmOptions
 from etmvs_cli.poses.sfm import run_sfm
 
@@ -118,7 +118,9 @@ def global_on_same_matches(photos: Path, work: Path, first: dict, truth: dict, o
     database = work / "database_global.db"
     shutil.copyfile(work / "database.db", database)
     started = time.perf_counter()
-    models = mapper_models("global", database, folder.root, work / "models_global", replace(options, mapper="global"))
+    with colmap_logging(verbose=False):
+        models = mapper_models("global", database, folder.root, work / "models_global",
+                               replace(options, mapper="global"))
     mapping = time.perf_counter() - started
     shared = {k: first["seconds"][k] for k in ("features", "matching") if k in first["seconds"]}
     row = {"mapper": "global", "matcher": first["matcher"], "candidate_pairs": first["candidate_pairs"],
