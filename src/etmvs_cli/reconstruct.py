@@ -322,7 +322,7 @@ def _run_fusion(run: _Run) -> dict:
     result = fuse_workspace(run.ws.depth_dir, run.ws.cloud_path, options,
                             progress=lambda done, total, _stats: run.progress.update("fusion", done=done, total=total))
     points = int(len(result.points))
-    notes = low_keep_notes(result.views, options.confidence_threshold(), options.method)
+    notes = low_keep_notes(result.views, options.for_workspace(run.ws.depth_dir).confidence_threshold(), options.method)
     for note in notes:
         run.progress.note(note)
     run.summary.update(points=points)

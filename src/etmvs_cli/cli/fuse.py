@@ -89,7 +89,7 @@ def fuse(
     result = _fuse_with_progress(workspace, out, options)
     console.print(f"[green]wrote[/] {result.ply_path} ({result.num_points:,} points from {len(result.views)} views, "
                   f"{result.seconds['total']:.1f} s); statistics in {result.stats_path}")
-    for note in low_keep_notes(result.views, options.confidence_threshold(), options.method):
+    for note in low_keep_notes(result.views, options.for_workspace(workspace).confidence_threshold(), options.method):
         console.print(f"[yellow]note[/]: {note}", soft_wrap=True)
     if result.mask_dir is not None:
         console.print(f"masks in {result.mask_dir}")
