@@ -146,7 +146,7 @@ def check_fit(model: nn.Module, state_dict: Mapping[str, Tensor], origin: str) -
 
 
 def load_checkpoint(path_or_state: str | os.PathLike | Mapping[str, Any], model: ETMVSNet | None = None,
-                    map_location: Any = "cpu") -> ETMVSNet:
+                    map_location: Any = "cpu", origin: str | None = None) -> ETMVSNet:
     """A model with the weights of a checkpoint, in eval mode.
 
     Args:
@@ -155,13 +155,15 @@ def load_checkpoint(path_or_state: str | os.PathLike | Mapping[str, Any], model:
             state dict, in the authors' names or ours, with or without a ``module.`` prefix.
         model: the model to load into; None builds ``ETMVSNet()`` (the authors' configuration).
         map_location: passed to ``torch.load``.
+        origin: what error messages name for an already loaded ``path_or_state`` (default
+            "checkpoint"); a file is named by its path.
 
     Raises:
         CheckpointError: the file is missing or not a torch checkpoint, or its tensors do not fit
             (the message lists missing / unexpected / mis-shaped tensors by the authors' names).
     """
     if isinstance(path_or_state, Mapping):
-        origin, content = "checkpoint", path_or_state
+        origin, content = origin or "checkpoint", path_or_state
     else:
         origin = str(path_or_state)
         content = read_checkpoint_file(Path(path_or_state), map_location)

@@ -5,10 +5,9 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-import torch
-
 from etmvs_cli.errors import CheckpointError
 from etmvs_cli.model import load_checkpoint, save_checkpoint
+from etmvs_cli.model.checkpoint import read_checkpoint_file
 
 #: A shipped checkpoint must stay this small (the weights are about 4.4 MB).
 MAX_SHIPPED_BYTES = 5 * 1024 * 1024
@@ -21,8 +20,8 @@ def export_weights(source: str | Path, dest: str | Path, card: dict[str, Any]) -
     checkpoints reads it. Training metadata of ``source`` (paths, random state) is dropped;
     ``card`` says what the weights are (data, recipe, steps, measured quality).
     """
-    model = load_checkpoint(source)  # refuses non-finite tensors, naming the file
-    content = torch.load(source, map_location="cpu", weights_only=True)
+    content = read_checkpoint_file(Path(source))
+    model = load_checkpoint(content, origin=str(source))  # refuses non-finite tensors, naming the file
     save_checkpoint(dest, model, epoch=int(content.get("epoch", 0)), etmvs=dict(card))
     size = Path(dest).stat().st_size
     if size > MAX_SHIPPED_BYTES:
