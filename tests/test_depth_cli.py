@@ -91,3 +91,46 @@ def test_depth_command_matches_the_reference_and_resumes(fixtures_dir, checkpoin
     again = run_cli(*args)
     assert again.exit_code == 0 and "already done" in again.output
     assert (out / "depth_est" / "00000000.pfm").stat().st_mtime_ns == mtime
+
+
+def _run_entry_point(code: str, tmp_path: Path):
+    import subprocess
+    import sys
+
+    return subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=300)
+
+
+def test_entry_point_runs_exit_handlers_and_writes_whole_files(fixtures_dir, checkpoint, tmp_path):
+    """``etmvs`` as installed (``etmvs_cli.cli:main``), which leaves without the interpreter's
+    teardown after a successful command: the exit handlers still run, the streams are flushed,
+    the status is 0, and the outputs are whole (same depth map as the in-process command)."""
+    out = tmp_path / "out"
+    marker = tmp_path / "exit_handler_ran"
+    code = (
+        "import atexit, pathlib, sys\n"
+        f"atexit.register(lambda: pathlib.Path({str(marker)!r}).write_text('yes'))\n"
+        f"sys.argv = ['etmvs', 'depth', {str(fixtures_dir / 'scene_dino')!r}, '--out', {str(out)!r}, "
+        f"'--weights', {str(checkpoint)!r}, '--num-views', '3', '--max-width', '320', '--max-height', '256', "
+        "'--views', '0']\n"
+        "from etmvs_cli.cli import main\n"
+        "main()\n"
+        "print('not reached: main() ends the process')\n")
+    result = _run_entry_point(code, tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert marker.read_text() == "yes"
+    assert "1 view(s) written" in result.stderr and "not reached" not in result.stdout
+    in_process = tmp_path / "in_process"
+    assert run_cli("depth", fixtures_dir / "scene_dino", "--out", in_process, "--weights", checkpoint,
+                   "--num-views", "3", "--max-width", "320", "--max-height", "256", "--views", "0").exit_code == 0
+    for sub in ("depth_est/00000000.pfm", "confidence/00000000.pfm"):
+        assert np.array_equal(read_pfm(out / sub), read_pfm(in_process / sub))
+    assert (out / "preview" / "00000000.png").read_bytes() == (in_process / "preview" / "00000000.png").read_bytes()
+
+
+def test_entry_point_keeps_the_error_status(tmp_path):
+    """A failing command leaves the ordinary way: status 1 and its one-line error."""
+    code = ("import sys\nsys.argv = ['etmvs', 'depth', 'nowhere', '--out', 'out']\n"
+            "from etmvs_cli.cli import main\nmain()\n")
+    result = _run_entry_point(code, tmp_path)
+    assert result.returncode == 1
+    assert "nowhere" in result.stderr + result.stdout

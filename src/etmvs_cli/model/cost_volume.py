@@ -97,8 +97,46 @@ def view_weight(cost: Tensor, channels: int) -> Tensor:
     return torch.softmax(cost.sum(1) / VIEW_WEIGHT_TEMPERATURE, 1) / math.sqrt(channels)
 
 
-#: Bytes of warped source features per chunk of hypotheses at inference.
-WARP_BUDGET_BYTES = 32 << 20
+#: Bytes of warped source features per chunk of hypotheses at inference (two full-resolution
+#: planes of 8 channels at 1152 x 832, so that both cores warp one each).
+WARP_BUDGET_BYTES = 64 << 20
+
+
+def _warp_planes(src_features: Tensor, grid: Tensor, num_depths: int) -> Tensor:
+    """Bilinear samples of one view's features at ``num_depths`` planes of coordinates, plane-major.
+
+    The planes go to ``grid_sample`` as a batch over a broadcast view of the features (no copy):
+    its CPU kernel runs the items of a batch in parallel, not the rows of one item.
+
+    Args:
+        src_features: (1, C, H_src, W_src); grid: (1, D * H, W, 2) as :func:`sampling_grid` makes it.
+
+    Returns:
+        (D, C, H, W), the bits of ``grid_sample`` on the (1, D * H, W) grid.
+    """
+    _, channels, src_height, src_width = src_features.shape
+    planes = grid.reshape(num_depths, -1, grid.shape[2], 2)
+    return F.grid_sample(src_features.expand(num_depths, channels, src_height, src_width), planes,
+                         mode="bilinear", padding_mode="zeros", align_corners=True)
+
+
+def _plane_major_correlation(ref_features: Tensor, warped: Tensor, groups: int) -> Tensor:
+    """:func:`group_correlation` of plane-major samples, in its summation order (same bits).
+
+    Args:
+        ref_features: (1, C, H, W); warped: (D, C, H, W).
+
+    Returns:
+        (1, G, D, H, W).
+    """
+    num_depths, channels, height, width = warped.shape
+    per_group = channels // groups
+    ref = ref_features.reshape(1, groups, per_group, 1, height, width)
+    by_group = warped.reshape(num_depths, groups, per_group, height, width).transpose(0, 1).unsqueeze(0)
+    out = torch.mul(by_group[:, :, :, 0], ref[:, :, 0])
+    for channel in range(1, per_group):
+        out.addcmul_(by_group[:, :, :, channel], ref[:, :, channel])
+    return out.div_(per_group)
 
 
 def _source_cost(ref_features: Tensor, src_features: Tensor, rot_pixels: Tensor, trans: Tensor,
@@ -106,27 +144,27 @@ def _source_cost(ref_features: Tensor, src_features: Tensor, rot_pixels: Tensor,
     """Group correlation of one source view over all hypotheses: (B, G, D, H, W).
 
     At inference the hypotheses are taken in chunks, so that the warped features of only a few
-    depth planes exist at once.
+    depth planes exist at once, and each batch item's planes are warped as one batch.
     """
     batch, channels, src_height, src_width = src_features.shape
     _, num_depths, height, width = hypotheses.shape
-    plane_bytes = batch * channels * height * width * src_features.element_size()
-    step = num_depths if torch.is_grad_enabled() else max(1, min(num_depths, WARP_BUDGET_BYTES // plane_bytes))
-    cost = None
-    for first in range(0, num_depths, step):
-        chunk = hypotheses[:, first:first + step]
+    if torch.is_grad_enabled():
         with torch.no_grad():
-            grid = sampling_grid(rot_pixels, trans, chunk, src_height, src_width)
+            grid = sampling_grid(rot_pixels, trans, hypotheses, src_height, src_width)
         warped = F.grid_sample(src_features, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
-        del grid
-        part = group_correlation(ref_features, warped.reshape(batch, channels, chunk.shape[1], height, width), groups)
-        del warped
-        if step == num_depths:
-            return part
-        if cost is None:
-            cost = part.new_empty((batch, groups, num_depths, height, width))
-        cost[:, :, first:first + step] = part
-    assert cost is not None
+        return group_correlation(ref_features, warped.reshape(batch, channels, num_depths, height, width), groups)
+    plane_bytes = channels * height * width * src_features.element_size()
+    step = max(1, min(num_depths, WARP_BUDGET_BYTES // plane_bytes))
+    cost = ref_features.new_empty((batch, groups, num_depths, height, width))
+    for item in range(batch):
+        for first in range(0, num_depths, step):
+            chunk = hypotheses[item:item + 1, first:first + step]
+            grid = sampling_grid(rot_pixels[item:item + 1], trans[item:item + 1], chunk, src_height, src_width)
+            warped = _warp_planes(src_features[item:item + 1], grid, chunk.shape[1])
+            del grid
+            cost[item:item + 1, :, first:first + step] = _plane_major_correlation(
+                ref_features[item:item + 1], warped, groups)
+            del warped
     return cost
 
 

@@ -33,9 +33,8 @@ _PLANAR_STRIDE = (1, 2, 2)
 #: stage 4 at 1152 x 832). Above this many bytes of columns, :func:`conv3d_bounded` convolves
 #: slabs of output planes / rows instead.
 COLUMN_BUDGET_BYTES = 96 << 20
-#: oneDNN planar convolutions on inputs larger than this, and transposed convolutions on outputs
-#: larger than this, run in slabs of about this size (oneDNN's plain-layout path reorders whole
-#: tensors, 3-4x the output).
+#: oneDNN planar convolutions on inputs larger than this run in slabs of about this size
+#: (oneDNN's plain-layout path reorders whole tensors, 3-4x the output).
 SLAB_BYTES = 48 << 20
 
 
@@ -166,23 +165,23 @@ class UpConvBnReLU3d(nn.Module):
         return F.relu(self.bn(self._transposed_conv(x)), inplace=True)
 
     def _transposed_conv(self, x: Tensor) -> Tensor:
-        """``self.conv(x)``; at inference on the CPU, for outputs above ``SLAB_BYTES``, in slabs of
-        input columns, which gives the same values.
+        """``self.conv(x)``; at inference on the CPU, as a 2D transposed convolution of the depth planes.
 
-        Output columns [2a, 2b) only receive input columns [a, b] (kernel 3, stride 2, padding 1),
-        so each slab is convolved with one extra column on its right and cropped. Kernel choice
-        depends on neither the width nor the slab, and each output sums the same taps.
+        The kernel is one plane deep, so each output plane only sees its own input plane: the
+        planes go through ``conv_transpose2d`` as one batch, channels-last, where oneDNN runs it
+        (PyTorch's own 3D kernel, which the 3D call picks on the CPU, is 3-4x slower on these
+        shapes and unfolds its whole input). Each output sums the same taps.
         """
-        width = x.shape[-1]
-        out_column_bytes = 2 * x.element_size() * x.shape[0] * self.conv.out_channels * x.shape[2] * 2 * x.shape[3]
-        step = max(1, SLAB_BYTES // out_column_bytes)
-        if torch.is_grad_enabled() or x.device.type != "cpu" or step >= width:
+        if torch.is_grad_enabled() or x.device.type != "cpu":
             return self.conv(x)
-        out = x.new_empty((x.shape[0], self.conv.out_channels, x.shape[2], 2 * x.shape[3], 2 * width))
-        for first in range(0, width, step):
-            last = min(width, first + step)
-            out[..., 2 * first:2 * last] = self.conv(x[..., first:min(width, last + 1)])[..., :2 * (last - first)]
-        return out
+        batch, channels, depth, height, width = x.shape
+        planes = x.transpose(1, 2).reshape(batch * depth, channels, height, width) \
+            .contiguous(memory_format=torch.channels_last)
+        out = F.conv_transpose2d(planes, self.conv.weight[:, :, 0], self.conv.bias, stride=self.conv.stride[1:],
+                                 padding=self.conv.padding[1:], output_padding=self.conv.output_padding[1:])
+        del planes
+        out = out.reshape(batch, depth, out.shape[1], out.shape[2], out.shape[3]).transpose(1, 2)
+        return out.contiguous()
 
 
 class CostRegularizer(nn.Module):
