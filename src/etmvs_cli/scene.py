@@ -7,6 +7,8 @@ the reference test loader does (section 1 of the reference text).
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -119,14 +121,19 @@ class Scene:
         if ref not in self.pairs:
             raise InputError(f"view {ref} is not in pair.txt", self.root / "pair.txt")
         view_ids = [ref, *self.source_views(ref, num_views)]
-        images, extrinsics, intrinsics, cams = [], [], [], []
-        target: tuple[int, int] | None = None
+        image_paths = []
         for view in view_ids:
             image_path = self.image_path(view)
             if image_path is None:
                 raise InputError(f"the image of view {view} is gone (moved or deleted while the command ran?)",
                                  self.root / "images" / f"{view:08d}.jpg")
-            image = read_image_rgb(image_path)
+            image_paths.append(image_path)
+        # decoding releases the GIL: the views' images are read side by side
+        with ThreadPoolExecutor(max_workers=min(len(image_paths), os.cpu_count() or 1)) as pool:
+            decoded = list(pool.map(read_image_rgb, image_paths))
+        images, extrinsics, intrinsics, cams = [], [], [], []
+        target: tuple[int, int] | None = None
+        for view, image in zip(view_ids, decoded):
             cam = self.cams[view]
             height, width = image.shape[:2]
             if target is None:

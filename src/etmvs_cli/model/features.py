@@ -153,7 +153,10 @@ class FeaturePyramid(nn.Module):
                 ref_coarse = levels[3]
             elif epipolar_labels is not None:
                 ref_labels, src_labels = epipolar_labels[view - 1]
-                levels[3] = self.epipolar_transformer(ref_coarse, levels[3], ref_labels, src_labels)
+                # back to the layout of the other levels: the top-down path's sums and convolutions
+                # take their fast path only when both operands share it
+                levels[3] = self.epipolar_transformer(ref_coarse, levels[3], ref_labels, src_labels) \
+                    .contiguous(memory_format=layout)
             for stage, feature in enumerate(self.decode(*levels)):
                 per_stage[stage].append(feature.contiguous())
             del levels
