@@ -147,18 +147,23 @@ class EpipolarTransformer(nn.Module):
         self.local_augmentation = nn.Conv2d(channels, channels, 3, padding=1, bias=False)
         self.residual = nn.Conv2d(channels, channels, 1, bias=False)
 
-    def forward(self, ref_coarse: Tensor, src_coarse: Tensor, ref_labels: Tensor, src_labels: Tensor) -> Tensor:
+    def forward(self, ref_coarse: Tensor, src_coarse: Tensor, ref_labels: Tensor, src_labels: Tensor,
+                position: Tensor | None = None) -> Tensor:
         """Augmented source coarse features.
 
         Args:
             ref_coarse, src_coarse: (B, C, h, w) coarsest encoder outputs.
             ref_labels, src_labels: (B, h, w) integer line labels (0 = on no line) of this pair.
+            position: (C, h, w) :func:`sine_position_encoding` on the features' device, when the
+                caller has it for several pairs (computed here otherwise).
 
         Returns:
             (B, C, h, w); a batch item with at most one common label is returned unchanged.
         """
         batch, channels, height, width = src_coarse.shape
-        position = sine_position_encoding(channels, height, width).to(src_coarse.device).reshape(channels, -1)
+        if position is None:
+            position = sine_position_encoding(channels, height, width).to(src_coarse.device)
+        position = position.reshape(channels, -1)
         ref_labels = ref_labels.to(src_coarse.device, torch.long).reshape(batch, -1)
         src_labels = src_labels.to(src_coarse.device, torch.long).reshape(batch, -1)
         items = []

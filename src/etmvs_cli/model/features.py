@@ -23,7 +23,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from etmvs_cli.model.epipolar_transformer import EpipolarTransformer
+from etmvs_cli.model.epipolar_transformer import EpipolarTransformer, sine_position_encoding
 
 BASE_CHANNELS = 8
 #: Feature channels handed to stage 1..4.
@@ -151,11 +151,12 @@ class FeaturePyramid(nn.Module):
             levels = list(self.encode(images[:, view].contiguous(memory_format=layout)))
             if view == 0:
                 ref_coarse = levels[3]
+                position = sine_position_encoding(*ref_coarse.shape[1:]).to(ref_coarse.device)
             elif epipolar_labels is not None:
                 ref_labels, src_labels = epipolar_labels[view - 1]
                 # back to the layout of the other levels: the top-down path's sums and convolutions
                 # take their fast path only when both operands share it
-                levels[3] = self.epipolar_transformer(ref_coarse, levels[3], ref_labels, src_labels) \
+                levels[3] = self.epipolar_transformer(ref_coarse, levels[3], ref_labels, src_labels, position) \
                     .contiguous(memory_format=layout)
             for stage, feature in enumerate(self.decode(*levels)):
                 per_stage[stage].append(feature.contiguous())
