@@ -325,18 +325,15 @@ def _plain_and_lean(reference_state, lean_model=None):
 
 
 def test_chunked_inference_is_bit_identical_to_unchunked_inference(monkeypatch, reference_state):
-    """Warping in chunks of planes, oneDNN / transposed convolutions in slabs, and the
-    full-resolution FPN level in bands of 64 rows give the bits of the same inference path
-    run on whole tensors."""
+    """Warping in chunks of planes and oneDNN convolutions in slabs give the bits of the same
+    inference path run on whole tensors."""
     from etmvs_cli.model import cost_volume, features, regularizer
 
     monkeypatch.setattr(regularizer, "SLAB_BYTES", 1 << 40)
     monkeypatch.setattr(cost_volume, "WARP_BUDGET_BYTES", 1 << 40)
-    monkeypatch.setattr(features, "BAND_BYTES", 1 << 40)
     _, whole = _plain_and_lean(reference_state)
     monkeypatch.setattr(regularizer, "SLAB_BYTES", 4096)
     monkeypatch.setattr(cost_volume, "WARP_BUDGET_BYTES", 4096)
-    monkeypatch.setattr(features, "BAND_BYTES", 64 * 64 * 192 * 4)  # two bands of 64 rows
     _, chunked = _plain_and_lean(reference_state)
     for a, b in zip(whole, chunked):
         assert torch.equal(a.depth, b.depth)
@@ -346,15 +343,15 @@ def test_chunked_inference_is_bit_identical_to_unchunked_inference(monkeypatch, 
 
 @pytest.mark.parametrize("folded", [False, True], ids=["eval", "batch-norm-folded"])
 def test_inference_stays_within_rounding_of_the_plain_path(monkeypatch, reference_state, folded):
-    """The inference kernels (oneDNN, channel products, 1-row GEMM slabs, 8-row bands) and
-    batch norm folded into the convolutions only move probabilities by float rounding."""
+    """The inference kernels (oneDNN, channel products, 1-row GEMM slabs, the full-resolution
+    FPN level tap by tap) and batch norm folded into the convolutions only move probabilities
+    by float rounding."""
     from etmvs_cli.model import cost_volume, features, regularizer
     from etmvs_cli.model.inference import prepare_for_inference
 
     monkeypatch.setattr(regularizer, "COLUMN_BUDGET_BYTES", 4096)
     monkeypatch.setattr(regularizer, "SLAB_BYTES", 4096)
     monkeypatch.setattr(cost_volume, "WARP_BUDGET_BYTES", 4096)
-    monkeypatch.setattr(features, "BAND_BYTES", 4096)
     lean_model = prepare_for_inference(load_checkpoint({"model": reference_state})) if folded else None
     plain, lean = _plain_and_lean(reference_state, lean_model)
     for a, b in zip(plain, lean):

@@ -10,9 +10,10 @@ path with 64-channel lateral connections and one output head per cascade stage:
 
 For a source view the coarsest encoder output is first augmented by the epipolar transformer
 (attending to the reference view's coarsest encoder output), before the top-down path.
-Views are processed one at a time, and at CPU inference the full-resolution level adds its
-lateral and applies ``output0`` in bands of rows (same bits: both are convolutions, cut with a
-one-row halo), so a single 64-channel full-resolution map exists at a time.
+Views are processed one at a time. At inference the full-resolution level never builds its
+64-channel map: the top-down path is linear, so ``output0(up2(x) + lateral0(level0))`` is
+computed tap by tap from the half-resolution map (``FeaturePyramid._full_resolution_by_taps``),
+which moves the result by float rounding only.
 """
 
 from __future__ import annotations
@@ -28,8 +29,6 @@ from etmvs_cli.model.epipolar_transformer import EpipolarTransformer, sine_posit
 BASE_CHANNELS = 8
 #: Feature channels handed to stage 1..4.
 STAGE_CHANNELS = (64, 32, 16, 8)
-#: Bytes of 64-channel full-resolution map per band of rows at inference.
-BAND_BYTES = 64 << 20
 
 
 class ConvBnReLU2d(nn.Module):
@@ -56,6 +55,22 @@ def _encoder_level(in_channels: int, out_channels: int, first_stride: int, repea
 def _upsample2(x: Tensor) -> Tensor:
     """Bilinear x2 with ``align_corners=True``: (B, C, h, w) -> (B, C, 2h, 2w)."""
     return F.interpolate(x, scale_factor=2, mode="bilinear", align_corners=True)
+
+
+def _padded_bias_response(taps: Tensor, height: int, width: int) -> Tensor:
+    """A zero-padded 3 x 3 convolution of an all-ones map, from its per-tap responses.
+
+    Args:
+        taps: (O, 3, 3), the response of each tap (ky, kx) to a one.
+
+    Returns:
+        (O, height, width): the sum of the taps that fall inside the map at each pixel.
+    """
+    inside_rows = taps.new_ones((3, height))
+    inside_rows[0, 0] = inside_rows[2, -1] = 0
+    inside_columns = taps.new_ones((3, width))
+    inside_columns[0, 0] = inside_columns[2, -1] = 0
+    return torch.einsum("oyx,yi,xj->oij", taps, inside_rows, inside_columns)
 
 
 class FeaturePyramid(nn.Module):
@@ -89,43 +104,59 @@ class FeaturePyramid(nn.Module):
     def decode(self, level0: Tensor, level1: Tensor, level2: Tensor, level3: Tensor) -> list[Tensor]:
         """Top-down path: encoder levels -> stage features, stage 1 (B, 64, H/8, W/8) first.
 
-        Each upsampled map is summed with its lateral in place, so at most two full-resolution
-        64-channel maps exist at once.
+        Each upsampled map is summed with its lateral in place; at inference the full-resolution
+        64-channel map is never built (:meth:`_full_resolution_by_taps`).
         """
         stage1 = self.output3(level3)
         x = _upsample2(level3).add_(self.lateral2(level2))
         stage2 = self.output2(x)
         x = _upsample2(x).add_(self.lateral1(level1))
         stage3 = self.output1(x)
-        x = _upsample2(x)
-        if torch.is_grad_enabled() or x.device.type != "cpu":
-            stage4 = self.output0(x.add_(self.lateral0(level0)))
+        if torch.is_grad_enabled():
+            stage4 = self.output0(_upsample2(x).add_(self.lateral0(level0)))
         else:
-            stage4 = self._full_resolution_in_bands(x, level0)
+            stage4 = self._full_resolution_by_taps(x, level0)
         return [stage1, stage2, stage3, stage4]
 
-    def _full_resolution_in_bands(self, upsampled: Tensor, level0: Tensor) -> Tensor:
-        """``output0(upsampled + lateral0(level0))`` computed in bands of rows.
+    def _full_resolution_by_taps(self, half: Tensor, level0: Tensor) -> Tensor:
+        """``output0(up2(half) + lateral0(level0))`` without the 64-channel full-resolution map.
 
-        Each band carries one halo row on either side and is convolved with the usual padding;
-        the first and last output rows of an inner band (which saw padding instead of the halo)
-        are dropped. Every kept output sums the same taps as the unbanded convolution.
+        Channel mixing commutes with bilinear upsampling and with shifts, and the upsampling is
+        separable, so the 3 x 3 convolution of the upsampled map is: the 9 taps' (O, 64) matrices
+        applied at half resolution (9 O channels), the columns upsampled, the 3 column taps
+        summed with their shifts (3 O channels), the rows upsampled, the 3 row taps summed with
+        their shifts. The lateral term is a 3 x 3 convolution of ``level0`` by the composed
+        kernels ``output0 o lateral0``, plus the lateral bias seen through ``output0``'s zero
+        padding (the in-image taps' sum, lower on the border rows and columns).
 
         Args:
-            upsampled: (B, 64, H, W); level0: (B, 8, H, W).
+            half: (B, 64, H/2, W/2), the map the plain path upsamples; level0: (B, 8, H, W).
 
         Returns:
-            (B, 8, H, W), equal to the unbanded result.
+            (B, O, H, W) contiguous, O = 8; the plain path's values up to float rounding.
         """
-        height = upsampled.shape[2]
-        row_bytes = upsampled.element_size() * upsampled.shape[0] * upsampled.shape[1] * upsampled.shape[3]
-        band_rows = max(8, BAND_BYTES // row_bytes)
-        out = upsampled.new_empty((upsampled.shape[0], self.output0.out_channels) + tuple(upsampled.shape[2:]))
-        for top in range(0, height, band_rows):
-            bottom = min(height, top + band_rows)
-            first, last = max(0, top - 1), min(height, bottom + 1)
-            band = self.lateral0(level0[:, :, first:last]).add_(upsampled[:, :, first:last])
-            out[:, :, top:bottom] = self.output0(band)[:, :, top - first:bottom - first]
+        weight = self.output0.weight  # (O, 64, 3, 3)
+        out_channels = weight.shape[0]
+        batch, channels, height, width = half.shape
+        full_height, full_width = level0.shape[-2:]
+        # (kx, ky, o) channel order, as one matrix product producing the plain layout
+        tap_matrix = weight.permute(3, 2, 0, 1).reshape(9 * out_channels, channels)
+        pixels = half.permute(0, 2, 3, 1).reshape(batch, height * width, channels).transpose(1, 2)
+        taps = torch.matmul(tap_matrix, pixels).view(batch, 9 * out_channels, height, width)
+        taps = F.interpolate(taps, size=(height, full_width), mode="bilinear", align_corners=True)
+        third = 3 * out_channels
+        rows = taps[:, third:2 * third].clone()  # column tap kx = 1, then kx = 0 and 2 shifted
+        rows[..., 1:] += taps[:, :third, :, :-1]
+        rows[..., :-1] += taps[:, 2 * third:, :, 1:]
+        del taps
+        rows = F.interpolate(rows, size=(full_height, full_width), mode="bilinear", align_corners=True)
+        out = rows[:, out_channels:2 * out_channels].clone()  # row tap ky = 1, then ky = 0 and 2
+        out[:, :, 1:] += rows[:, :out_channels, :-1]
+        out[:, :, :-1] += rows[:, 2 * out_channels:, 1:]
+        del rows
+        lateral = self.lateral0
+        out += F.conv2d(level0, torch.einsum("ocyx,ci->oiyx", weight, lateral.weight[:, :, 0, 0]), padding=1)
+        out += _padded_bias_response(torch.einsum("ocyx,c->oyx", weight, lateral.bias), full_height, full_width)
         return out
 
     def forward(self, images: Tensor, epipolar_labels: Sequence[tuple[Tensor, Tensor]] | None) -> list[list[Tensor]]:

@@ -165,23 +165,24 @@ class UpConvBnReLU3d(nn.Module):
         return F.relu(self.bn(self._transposed_conv(x)), inplace=True)
 
     def _transposed_conv(self, x: Tensor) -> Tensor:
-        """``self.conv(x)``; at inference on the CPU, as a 2D transposed convolution of the depth planes.
+        """``self.conv(x)``; at inference on the CPU, as 2D transposed convolutions of the depth planes.
 
-        The kernel is one plane deep, so each output plane only sees its own input plane: the
-        planes go through ``conv_transpose2d`` as one batch, channels-last, where oneDNN runs it
-        (PyTorch's own 3D kernel, which the 3D call picks on the CPU, is 3-4x slower on these
-        shapes and unfolds its whole input). Each output sums the same taps.
+        The kernel is one plane deep, so each output plane only sees its own input plane: each
+        plane goes through ``conv_transpose2d`` channels-last, where oneDNN runs it (PyTorch's own
+        3D kernel, which the 3D call picks on the CPU, is 3-4x slower on these shapes), into its
+        place in the output. One plane per call, so that the kernel, and with it the rounding,
+        does not depend on how many planes there are. Each output sums the same taps.
         """
         if torch.is_grad_enabled() or x.device.type != "cpu":
             return self.conv(x)
-        batch, channels, depth, height, width = x.shape
-        planes = x.transpose(1, 2).reshape(batch * depth, channels, height, width) \
-            .contiguous(memory_format=torch.channels_last)
-        out = F.conv_transpose2d(planes, self.conv.weight[:, :, 0], self.conv.bias, stride=self.conv.stride[1:],
-                                 padding=self.conv.padding[1:], output_padding=self.conv.output_padding[1:])
-        del planes
-        out = out.reshape(batch, depth, out.shape[1], out.shape[2], out.shape[3]).transpose(1, 2)
-        return out.contiguous()
+        conv = self.conv
+        batch, _, depth, height, width = x.shape
+        out = x.new_empty((batch, conv.out_channels, depth, 2 * height, 2 * width))
+        for plane in range(depth):
+            out[:, :, plane] = F.conv_transpose2d(
+                x[:, :, plane].contiguous(memory_format=torch.channels_last), conv.weight[:, :, 0], conv.bias,
+                stride=conv.stride[1:], padding=conv.padding[1:], output_padding=conv.output_padding[1:])
+        return out
 
 
 class CostRegularizer(nn.Module):
