@@ -3,7 +3,9 @@
 Every run is a fresh child process (imports, start-up, loading, work, writing: what a user
 waits for). The two commands alternate (ours, theirs, ours, theirs, ...) so that a change in
 the machine's load lands on both; the ratio reported is the median of the per-pair ratios, and
-every time is printed. Peak memory is the child's peak resident set (``ru_maxrss``).
+every time is printed. Peak memory is the child's peak resident set (``ru_maxrss``); CPU
+seconds (user + system) are printed beside the wall time, as a check on a shared machine,
+where the wall time of a run also measures what else was running.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ FIXTURES = SHARED / "reference" / "fixtures"
 class Run:
     seconds: float
     peak_gb: float
+    cpu_seconds: float = float("nan")
 
 
 def baseline_missing_reason() -> str | None:
@@ -60,7 +63,7 @@ def run_child(command: Sequence[str], env: dict[str, str] | None = None) -> Run:
     seconds = time.perf_counter() - start
     if os.waitstatus_to_exitcode(status) != 0:
         raise SystemExit(f"failed (exit {os.waitstatus_to_exitcode(status)}): {' '.join(command)}")
-    return Run(seconds, usage.ru_maxrss / 1024**2)  # ru_maxrss is in KiB on Linux
+    return Run(seconds, usage.ru_maxrss / 1024**2, usage.ru_utime + usage.ru_stime)  # ru_maxrss: KiB on Linux
 
 
 def alternate(ours: Sequence[str], theirs: Sequence[str], repeats: int, label: str,
@@ -75,7 +78,8 @@ def alternate(ours: Sequence[str], theirs: Sequence[str], repeats: int, label: s
         for side, command, runs in (("ours", ours, ours_runs), ("theirs", theirs, theirs_runs)):
             run = run_child(command, ours_env if side == "ours" else None)
             runs.append(run)
-            print(f"  {label} pair {index + 1}: {side:6s} {run.seconds:7.2f} s  peak {run.peak_gb:5.2f} GB", flush=True)
+            print(f"  {label} pair {index + 1}: {side:6s} {run.seconds:7.2f} s  (CPU {run.cpu_seconds:6.2f} s)"
+                  f"  peak {run.peak_gb:5.2f} GB", flush=True)
             if after_each is not None:
                 after_each(side, index)
     return ours_runs, theirs_runs
@@ -90,6 +94,9 @@ def summarise(ours: list[Run], theirs: list[Run], label: str) -> float:
     print(f"  authors {', '.join(f'{r.seconds:.2f}' for r in theirs)} s   (median {statistics.median(r.seconds for r in theirs):.2f} s)")
     print(f"  per-pair ratios (authors / etmvs): {', '.join(f'{r:.2f}' for r in ratios)}")
     print(f"  median ratio: {median:.2f}x")
+    cpu_ratios = [t.cpu_seconds / o.cpu_seconds for o, t in zip(ours, theirs)]
+    print(f"  CPU seconds: etmvs {', '.join(f'{r.cpu_seconds:.2f}' for r in ours)}; authors "
+          f"{', '.join(f'{r.cpu_seconds:.2f}' for r in theirs)}; median per-pair ratio {statistics.median(cpu_ratios):.2f}x")
     print(f"  peak RSS: etmvs {max(r.peak_gb for r in ours):.2f} GB, authors {max(r.peak_gb for r in theirs):.2f} GB")
     return median
 
