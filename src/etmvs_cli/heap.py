@@ -5,7 +5,10 @@ blocks above its mmap threshold (at most 32 MB by default) with fresh ``mmap`` p
 them on ``free``, so every such tensor page-faults its pages in again (about 3.4 million faults,
 roughly a third of the time of a cold forward pass on a 2-core machine). Raising the mmap and
 trim thresholds lets freed blocks be reused instead, at the price of a resident set that stays
-near its peak (about +100 MB at the DTU preset).
+near its peak (about +100 MB at the DTU preset). The mmap threshold stays at 96 MB: the few
+larger temporaries of a forward pass (about ten, of 100-140 MB) keep their own mappings, since
+a block of that size back in the heap is soon split by smaller ones and the heap grows by the
+next large one (about 100 MB more peak memory at 1152 x 832, for no measurable time).
 
 Call :func:`reuse_freed_memory` once, early, in a process that runs the model on the CPU (the
 command-line tools do). It changes nothing else and is a no-op where glibc is not the C library.
@@ -21,7 +24,7 @@ _M_TRIM_THRESHOLD = -1
 _M_MMAP_THRESHOLD = -3
 
 
-def reuse_freed_memory(mmap_threshold: int = 256 << 20, trim_threshold: int = 1 << 30) -> bool:
+def reuse_freed_memory(mmap_threshold: int = 96 << 20, trim_threshold: int = 1 << 30) -> bool:
     """Keep freed heap blocks for reuse: ``mallopt`` M_MMAP_THRESHOLD and M_TRIM_THRESHOLD.
 
     Args:
