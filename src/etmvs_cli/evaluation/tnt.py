@@ -33,13 +33,15 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from etmvs_cli.errors import EmptyResultError, InputError
-from etmvs_cli.evaluation.neighbours import build_tree, nearest_distances, nearest_neighbours
+from etmvs_cli.evaluation.neighbours import build_tree, nearest_distances, nearest_neighbours, spatial_order
+from etmvs_cli.evaluation.rows import map_rows, select_rows, take_rows
 from etmvs_cli.evaluation.tnt_data import SCENE_TAU, CropVolume, TNTSceneFiles, read_alignment, read_crop_volume
 from etmvs_cli.geometry.alignment import umeyama
 from etmvs_cli.io.trajectory import Trajectory, read_log, read_mapping_reference
@@ -127,16 +129,23 @@ def _cloud(points: np.ndarray):
     return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
 
 
-def transform_points(points: np.ndarray, matrix: np.ndarray) -> np.ndarray:
-    """``points`` (N, 3) under the 4 x 4 ``matrix`` (a similarity: no projective row) -> (N, 3).
+def transform_points(points: np.ndarray, matrix: np.ndarray, workers: int = -1) -> np.ndarray:
+    """``points`` (N, 3) under the 4 x 4 ``matrix`` (a similarity: no projective row) -> (N, 3),
+    in row chunks on ``workers`` threads.
 
     Summed column by column, in open3d's order, so that the points are bit for bit those of
     ``PointCloud.transform``: points on a voxel's or the crop's boundary fall on the same side.
     """
-    out = points[:, 0:1] * matrix[:3, 0]
-    for axis in (1, 2):
-        out += points[:, axis:axis + 1] * matrix[:3, axis]
-    out += matrix[:3, 3]
+    out = np.empty((len(points), 3))
+
+    def transform(rows: slice) -> None:
+        chunk, moved = points[rows], out[rows]
+        np.multiply(chunk[:, 0:1], matrix[:3, 0], out=moved)
+        for axis in (1, 2):
+            moved += chunk[:, axis:axis + 1] * matrix[:3, axis]
+        moved += matrix[:3, 3]
+
+    map_rows(transform, len(points), workers)
     return out
 
 
@@ -155,8 +164,8 @@ def uniform_downsample(points: np.ndarray, max_points: int = UNIFORM_MAX_POINTS)
     return points[:: int(round(len(points) / float(max_points)))]
 
 
-def _crop(points: np.ndarray, volume: CropVolume, what: str) -> np.ndarray:
-    cropped = points[volume.contains(points)]
+def _crop(points: np.ndarray, volume: CropVolume, what: str, workers: int = -1) -> np.ndarray:
+    cropped = select_rows(points, volume.contains, workers)
     if len(cropped) == 0:
         raise EmptyResultError(f"no point of the {what} lies inside the scene's crop volume"
                                + (" (is the reconstruction aligned? try without --no-align)"
@@ -230,10 +239,11 @@ def icp_pass(
     to a third of open3d's CPU time per pass (600 k points on two cores).
     """
     tree = build_tree(target, leafsize=leafsize, balanced=leafsize > 32)
-    cell = max(threshold / 8, 1e-9)
+    # a similarity keeps neighbours neighbours: the source's spatial order serves every iteration
+    order = spatial_order(source, max(threshold / 8, 1e-9))
 
     def pairs(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, float]:
-        distances, indices = nearest_neighbours(points, tree, threshold, workers, order_cell=cell)
+        distances, indices = nearest_neighbours(points, tree, threshold, workers, order=order)
         found = np.flatnonzero(indices < tree.n)
         fitness = len(found) / len(points)
         rmse = float(np.sqrt(np.mean(distances[found] ** 2))) if len(found) else 0.0
@@ -246,12 +256,12 @@ def icp_pass(
     for iterations in range(1, max_iterations + 1):
         if len(found) < 3:
             break
-        model = umeyama(moved[found], target[matched])
+        model = umeyama(take_rows(moved, found, workers), take_rows(target, matched, workers))
         update = np.identity(4)
         update[:3, :3] = model.scale * model.rotation
         update[:3, 3] = model.translation
         transformation = update @ transformation
-        moved = transform_points(moved, update)
+        moved = transform_points(moved, update, workers)
         previous = (fitness, rmse)
         found, matched, fitness, rmse = pairs(moved)
         if abs(previous[0] - fitness) < relative_fitness and abs(previous[1] - rmse) < relative_rmse:
@@ -271,7 +281,7 @@ def refine_alignment(
     transformation, records = initial, []
     for number, ((kind, voxel, threshold, leafsize), target) in enumerate(zip(passes, scan_passes), start=1):
         on_stage(f"ICP pass {number} of 3")
-        moved = _crop(transform_points(source, transformation), volume, "reconstruction")
+        moved = _crop(transform_points(source, transformation, workers), volume, "reconstruction", workers)
         moved = voxel_downsample(moved, voxel) if kind == "voxel" else uniform_downsample(moved)
         correction, record = icp_pass(moved, target, threshold, workers, leafsize=leafsize)
         transformation = correction @ transformation
@@ -307,6 +317,17 @@ def read_cloud(path: str | Path, what: str) -> np.ndarray:
     if not np.isfinite(points).all():
         points = points[np.isfinite(points).all(axis=1)]
     return points
+
+
+def _read_clouds(
+    reconstruction: str | Path, ground_truth: Path, volume: CropVolume, workers: int = -1,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The reconstruction (N, 3) and the scan cropped to ``volume`` (M, 3), read side by side
+    (reading and parsing release the GIL); an error of the reconstruction's comes first."""
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        scan = pool.submit(lambda: _crop(read_cloud(ground_truth, "ground-truth scan"), volume,
+                                         "ground-truth scan", workers))
+        return read_cloud(reconstruction, "reconstruction"), scan.result()
 
 
 def default_log_path(reconstruction: str | Path) -> Path:
@@ -349,11 +370,14 @@ def evaluate_tnt(
         trajectory, reference = read_log(log_path), read_log(files.reference_log)
         reference_to_scan = read_alignment(files.alignment)
     on_stage("reading clouds")
-    source = read_cloud(reconstruction, "reconstruction")
-    scan = _crop(read_cloud(files.ground_truth, "ground-truth scan"), volume, "ground-truth scan")
+    source, scan = _read_clouds(reconstruction, files.ground_truth, volume, options.workers)
     lap("read")
     on_stage("downsampling the scan")
     scan_half_voxel = voxel_downsample(scan, tau / 2)
+    # the uniform subsample copied rather than a view, so that the whole scan can go before the passes
+    scan_passes = ([voxel_downsample(scan, tau), scan_half_voxel, np.ascontiguousarray(uniform_downsample(scan))]
+                   if options.align else [])
+    del scan
     lap("scan_downsampling")
     transformation, records = np.identity(4), []
     if options.align:
@@ -361,14 +385,14 @@ def evaluate_tnt(
         transformation = trajectory_alignment(trajectory, reference, reference_to_scan,
                                               lambda: read_mapping_reference(files.mapping), options.seed, log_path,
                                               refit=options.alignment == "refit")
-        scan_passes = [voxel_downsample(scan, tau), scan_half_voxel, uniform_downsample(scan)]
         transformation, records = refine_alignment(source, scan_passes, transformation, volume, tau,
                                                    options.workers, on_stage)
-        del scan_passes
         lap("alignment")
+    del scan_passes
     on_stage("cropping and downsampling")
-    evaluated = voxel_downsample(_crop(transform_points(source, transformation), volume, "reconstruction"), tau / 2)
-    del source, scan
+    evaluated = voxel_downsample(_crop(transform_points(source, transformation, options.workers), volume,
+                                       "reconstruction", options.workers), tau / 2)
+    del source
     lap("reconstruction_downsampling")
     on_stage("distances")
     reach = options.plot_stretch * tau
