@@ -12,6 +12,7 @@ from __future__ import annotations
 import os
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
+from itertools import pairwise
 from typing import TypeVar
 
 import numpy as np
@@ -44,7 +45,7 @@ def row_slices(
     threads = worker_count(workers)
     chunks = max(1, min(threads * chunks_per_worker, rows // max(min_rows, 1)), -(-rows // max_rows))
     bounds = [rows * i // chunks for i in range(chunks + 1)]
-    return [slice(start, stop) for start, stop in zip(bounds[:-1], bounds[1:]) if stop > start]
+    return [slice(start, stop) for start, stop in pairwise(bounds) if stop > start]
 
 
 def map_rows(

@@ -158,10 +158,11 @@ def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
 
 
 def uniform_downsample(points: np.ndarray, max_points: int = UNIFORM_MAX_POINTS) -> np.ndarray:
-    """Every k-th point (k the rounded ratio) where there are more than ``max_points``."""
+    """Every k-th point (k the rounded ratio) where there are more than ``max_points``; a copy, not a
+    view, so that the whole cloud can be let go."""
     if len(points) <= max_points:
         return points
-    return points[:: int(round(len(points) / float(max_points)))]
+    return points[:: int(round(len(points) / float(max_points)))].copy()
 
 
 def _crop(points: np.ndarray, volume: CropVolume, what: str, workers: int = -1) -> np.ndarray:
@@ -374,10 +375,8 @@ def evaluate_tnt(
     lap("read")
     on_stage("downsampling the scan")
     scan_half_voxel = voxel_downsample(scan, tau / 2)
-    # the uniform subsample copied rather than a view, so that the whole scan can go before the passes
-    scan_passes = ([voxel_downsample(scan, tau), scan_half_voxel, np.ascontiguousarray(uniform_downsample(scan))]
-                   if options.align else [])
-    del scan
+    scan_passes = [voxel_downsample(scan, tau), scan_half_voxel, uniform_downsample(scan)] if options.align else []
+    del scan  # the passes hold what they need of it
     lap("scan_downsampling")
     transformation, records = np.identity(4), []
     if options.align:
