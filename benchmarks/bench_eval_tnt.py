@@ -41,6 +41,16 @@ def make_scene(root: Path, points: int, side: float) -> tuple[Path, Path, Path]:
     return scene_dir, cloud, log
 
 
+def generate_scene(root: Path, points: int, side: float) -> tuple[Path, Path, Path]:
+    """:func:`make_scene` in a child process (so that its memory is not counted in ours):
+    ``(scene_dir, cloud, log)``."""
+    generate = [sys.executable, "-c", "import sys; sys.path.insert(0, sys.argv[1]); import bench_eval_tnt as b; "
+                "from pathlib import Path; b.make_scene(Path(sys.argv[2]), int(sys.argv[3]), float(sys.argv[4]))",
+                str(Path(__file__).parent), str(root), str(points), str(side)]
+    subprocess.run(generate, check=True, env={**os.environ, "PYTHONPATH": str(REPO / "src")})
+    return root / "Ignatius", root / "recon" / "recon.ply", root / "recon" / "recon.log"
+
+
 def run_ours_here(scene_dir: Path, cloud: Path, log: Path) -> None:
     """The child process of one run of ours: evaluate, print one JSON line."""
     from etmvs_cli.evaluation.tnt import evaluate_tnt
@@ -93,11 +103,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="bench_tnt_") as tmp:
         root = Path(tmp)
         started = time.perf_counter()
-        generate = [sys.executable, "-c", "import sys; sys.path.insert(0, sys.argv[1]); import bench_eval_tnt as b; "
-                    "from pathlib import Path; b.make_scene(Path(sys.argv[2]), int(sys.argv[3]), float(sys.argv[4]))",
-                    str(Path(__file__).parent), str(root), str(args.points), str(args.side)]
-        subprocess.run(generate, check=True, env={**os.environ, "PYTHONPATH": str(REPO / "src")})
-        scene_dir, cloud, log = root / "Ignatius", root / "recon" / "recon.ply", root / "recon" / "recon.log"
+        scene_dir, cloud, log = generate_scene(root, args.points, args.side)
         print(f"scene: {args.points:,} points per cloud, {args.side} m; generated in {time.perf_counter() - started:.0f} s",
               flush=True)
         ours_cmd = [sys.executable, __file__, "--run-ours", str(scene_dir), str(cloud), str(log)]

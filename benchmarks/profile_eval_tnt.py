@@ -1,7 +1,10 @@
 """Profile: where ``etmvs eval-tnt`` spends wall and CPU time, stage by stage, on a generated pair.
 
-Usage: ``python benchmarks/profile_eval_tnt.py [--points N] [--side M] [--workers W]``
-(default 1 M points in each cloud; the scene of benchmarks/bench_eval_tnt.py).
+Usage: ``python benchmarks/profile_eval_tnt.py [--points N] [--side M] [--workers W] [--icp-iterations K]``
+(default 1 M points in each cloud; the scene of benchmarks/bench_eval_tnt.py, generated in a
+child process, so that the peak memory printed is the evaluation's). ``--icp-iterations``
+stops every ICP pass after K iterations: the same clouds and steps in a fraction of the time,
+to measure the memory of a large pair (its times and P/R/F are then not the full run's).
 
 Runs ``evaluate_tnt`` once with timers around its parts (crops, open3d's voxel downsampling,
 transforms, KD-tree builds and queries, the spatial sort, the Umeyama fits) and prints, per
@@ -10,6 +13,10 @@ stage, each part's calls, wall seconds, CPU seconds (of all threads) and the cor
 another, as the queries' own spatial sort in the distances, is counted in both). ``other``
 is what a stage's parts leave: Python, the fitness and RMSE of the ICP iterations, the
 scatter of the queries' results. Not a comparison: see bench_eval_tnt.py for that.
+
+Then the first query set of the first ICP pass again, in spatial order, cut in halves and in 32
+chunks, each chunk's CPU seconds on one thread: scipy's own ``workers=2`` gives each thread one
+half, so that the larger half bounds the wall time.
 """
 
 from __future__ import annotations
@@ -27,6 +34,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).parent))
 
 import bench_eval_tnt
+import numpy as np
 
 from etmvs_cli.evaluation import neighbours, tnt
 
@@ -46,6 +54,7 @@ class Timers:
         self.outer: dict[str, list[float]] = collections.defaultdict(lambda: [0.0, 0.0])
         self.stages: dict[str, list[float]] = {}
         self.stage, self.since, self.depth = "setup", (time.perf_counter(), time.process_time()), 0
+        self.first_queries: tuple | None = None
 
     def on_stage(self, name: str) -> None:
         now = (time.perf_counter(), time.process_time())
@@ -59,6 +68,8 @@ class Timers:
         def timed(*args, **kwargs):
             if threading.current_thread() is not threading.main_thread():
                 return function(*args, **kwargs)
+            if function.__name__ == "nearest_neighbours" and self.stage.startswith("ICP pass 1"):
+                self.first_queries = self.first_queries or (args, kwargs)
             wall, cpu = time.perf_counter(), time.process_time()
             self.depth += 1
             try:
@@ -94,9 +105,13 @@ def main() -> None:
     parser.add_argument("--points", type=int, default=1_000_000, help="points in each cloud")
     parser.add_argument("--side", type=float, default=0.5, help="edge of the scene's floor and walls (metres)")
     parser.add_argument("--workers", type=int, default=-1, help="threads (-1: all cores)")
+    parser.add_argument("--icp-iterations", type=int, default=None,
+                        help="stop every ICP pass after this many iterations (for the memory of a large pair)")
     args = parser.parse_args()
+    if args.icp_iterations is not None:
+        tnt.icp_pass = functools.partial(tnt.icp_pass, max_iterations=args.icp_iterations)
     with tempfile.TemporaryDirectory(prefix="profile_tnt_") as tmp:
-        scene_dir, cloud, log = bench_eval_tnt.make_scene(Path(tmp), args.points, args.side)
+        scene_dir, cloud, log = bench_eval_tnt.generate_scene(Path(tmp), args.points, args.side)
         timers = Timers()
         instrument(timers)
         wall, cpu = time.perf_counter(), time.process_time()
@@ -118,6 +133,26 @@ def main() -> None:
         outer_wall, outer_cpu = timers.outer[stage]
         if parts:
             print("  " + _line("other"[:28], stage_wall - outer_wall, stage_cpu - outer_cpu))
+    if timers.first_queries:
+        print_query_balance(*timers.first_queries)
+
+
+def print_query_balance(args: tuple, kwargs: dict) -> None:
+    """The CPU seconds of the halves and of 32 chunks of one query set, in spatial order."""
+    queries, tree, max_distance = args[:3]
+    order = kwargs.get("order")
+    if order is None:
+        order = neighbours.spatial_order(queries, kwargs.get("order_cell", max_distance / 8))
+    ordered = queries[order]
+    for parts in (2, 32):
+        costs = []
+        for chunk in np.array_split(ordered, parts):
+            started = time.thread_time()
+            tree.query(chunk, k=1, distance_upper_bound=max_distance, workers=1)
+            costs.append(time.thread_time() - started)
+        print(f"first query set of ICP pass 1 ({len(queries):,} queries) in {parts} chunks: CPU s "
+              + " ".join(f"{c:.3f}" for c in costs)
+              + (f"; two threads with one half each keep {sum(costs) / max(costs):.2f} cores busy" if parts == 2 else ""))
 
 
 if __name__ == "__main__":

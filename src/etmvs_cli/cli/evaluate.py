@@ -109,7 +109,7 @@ def eval_tnt(
     tau: float = typer.Option(None, "--tau", help="Distance threshold in metres. Default: the scene's (Barn 0.01, Caterpillar 0.005, Church 0.025, Courthouse 0.025, Ignatius 0.003, Meetingroom 0.01, Truck 0.005); needed for other scenes."),
     alignment: str = typer.Option("toolbox", "--alignment", help="toolbox: start ICP where the toolbox's RANSAC on the camera centres puts it (its numbers; like the toolbox on current open3d, a run may draw another sample); refit: then a least-squares fit on all RANSAC inliers (repeatable)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the RANSAC of the trajectory alignment."),
-    workers: int = typer.Option(-1, "--workers", help="Threads for the nearest-neighbour queries (-1: all cores)."),
+    workers: int = typer.Option(-1, "--workers", help="Threads for the nearest-neighbour queries and the point transforms and crops (-1: all cores)."),
 ) -> None:
     """The Tanks and Temples metric (precision, recall, F-score at tau), equal to the benchmark's toolbox."""
     from etmvs_cli.evaluation.tnt import TNTEvalOptions, evaluate_tnt

@@ -23,7 +23,8 @@ its numbers:
 
 What the toolbox computes and then does not use is left out (normals, error-coloured clouds
 unless asked for), the scan's crops and downsamplings are made once rather than once per pass,
-and the distances come from scipy's KD-tree on all cores.
+and the distances come from scipy's KD-tree, its queries balanced over all cores, with the
+transforms and crops in row chunks on the same threads (:mod:`etmvs_cli.evaluation.rows`).
 
 Cost: reading and cropping are linear in the points; each ICP pass and the distances are
 O(n log n) in the (downsampled) points, so a scene costs about as much as its largest cloud.
@@ -61,7 +62,7 @@ class TNTEvalOptions:
     register through the trajectory and ICP (off for clouds already in the scan's frame);
     ``alignment``: ``"toolbox"`` (the toolbox's RANSAC start) or ``"refit"`` (then a least-squares
     fit on its inliers, see :func:`trajectory_alignment`); ``seed``: of the RANSAC; ``workers``:
-    threads of the KD-tree queries (-1: all cores); ``plot_stretch``: the curves run to this many tau."""
+    threads of the KD-tree queries, transforms and crops (-1: all cores); ``plot_stretch``: the curves run to this many tau."""
 
     tau: float | None = None
     align: bool = True
