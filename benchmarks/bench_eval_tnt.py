@@ -9,7 +9,8 @@ scan has N points, the reconstruction N fresh samples with tau / 3 noise, a hole
 transformed into its own frame with a 60-camera trajectory. Ours (``evaluate_tnt``) and the
 toolbox (through benchmarks/tnt_toolbox_shim.py) run alternately, R times each, each in its own
 process, so that its peak resident memory is its own; every time, the wall and CPU seconds,
-the peak memory and the P/R/F of both, then the medians of the per-pair time ratios. Skips where ../shared/baseline or matplotlib
+the cores kept busy (CPU / wall), the peak memory and the P/R/F of both, then the medians of
+the per-pair time ratios. Skips where ../shared/baseline or matplotlib
 (which the toolbox imports) is absent.
 """
 
@@ -115,7 +116,8 @@ def main() -> None:
             runs = {}
             for name, command, tag in (("ours", ours_cmd, "OURS_RESULT"), ("toolbox", theirs_cmd, "TOOLBOX_RESULT")):
                 run = runs[name] = _child(command, tag)
-                print(f"[{repeat}] {name:7s}: {run['process_seconds']:7.1f} s wall, {run['cpu_seconds']:7.1f} s CPU, "
+                print(f"[{repeat}] {name:7s}: {run['process_seconds']:7.1f} s wall, {run['cpu_seconds']:7.1f} s CPU "
+                      f"({run['cpu_seconds'] / run['process_seconds']:.2f} cores), "
                       f"peak {run['peak_rss_mb']:6.0f} MB; P {run['precision']:.6f} R {run['recall']:.6f} "
                       f"F {run['fscore']:.6f}" + (f"; stages {run['stages']}" if "stages" in run else ""), flush=True)
             wall_ratios.append(runs["toolbox"]["process_seconds"] / runs["ours"]["process_seconds"])
