@@ -9,7 +9,8 @@ scan has N points, the reconstruction N fresh samples with tau / 3 noise, a hole
 transformed into its own frame with a 60-camera trajectory. Ours (``evaluate_tnt``) and the
 toolbox (through benchmarks/tnt_toolbox_shim.py) run alternately, R times each, each in its own
 process, so that its peak resident memory is its own; every time, the wall and CPU seconds,
-the peak memory and the P/R/F of both, then the medians of the per-pair time ratios. Skips where ../shared/baseline or matplotlib
+the cores kept busy (CPU / wall), the peak memory and the P/R/F of both, then the medians of
+the per-pair time ratios. Skips where ../shared/baseline or matplotlib
 (which the toolbox imports) is absent.
 """
 
@@ -39,6 +40,16 @@ def make_scene(root: Path, points: int, side: float) -> tuple[Path, Path, Path]:
     scene_dir = write_scene_dir(root, scan, crop, similarity(0.7, [0.1, 0.2, -0.3], [1.0, 2.0, 3.0]), poses)
     cloud, log = write_reconstruction(root / "recon", recon, similarity(2.5, [-0.4, 0.1, 0.9], [-3.0, 0.5, 1.0]), poses)
     return scene_dir, cloud, log
+
+
+def generate_scene(root: Path, points: int, side: float) -> tuple[Path, Path, Path]:
+    """:func:`make_scene` in a child process (so that its memory is not counted in ours):
+    ``(scene_dir, cloud, log)``."""
+    generate = [sys.executable, "-c", "import sys; sys.path.insert(0, sys.argv[1]); import bench_eval_tnt as b; "
+                "from pathlib import Path; b.make_scene(Path(sys.argv[2]), int(sys.argv[3]), float(sys.argv[4]))",
+                str(Path(__file__).parent), str(root), str(points), str(side)]
+    subprocess.run(generate, check=True, env={**os.environ, "PYTHONPATH": str(REPO / "src")})
+    return root / "Ignatius", root / "recon" / "recon.ply", root / "recon" / "recon.log"
 
 
 def run_ours_here(scene_dir: Path, cloud: Path, log: Path) -> None:
@@ -93,11 +104,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="bench_tnt_") as tmp:
         root = Path(tmp)
         started = time.perf_counter()
-        generate = [sys.executable, "-c", "import sys; sys.path.insert(0, sys.argv[1]); import bench_eval_tnt as b; "
-                    "from pathlib import Path; b.make_scene(Path(sys.argv[2]), int(sys.argv[3]), float(sys.argv[4]))",
-                    str(Path(__file__).parent), str(root), str(args.points), str(args.side)]
-        subprocess.run(generate, check=True, env={**os.environ, "PYTHONPATH": str(REPO / "src")})
-        scene_dir, cloud, log = root / "Ignatius", root / "recon" / "recon.ply", root / "recon" / "recon.log"
+        scene_dir, cloud, log = generate_scene(root, args.points, args.side)
         print(f"scene: {args.points:,} points per cloud, {args.side} m; generated in {time.perf_counter() - started:.0f} s",
               flush=True)
         ours_cmd = [sys.executable, __file__, "--run-ours", str(scene_dir), str(cloud), str(log)]
@@ -109,7 +116,8 @@ def main() -> None:
             runs = {}
             for name, command, tag in (("ours", ours_cmd, "OURS_RESULT"), ("toolbox", theirs_cmd, "TOOLBOX_RESULT")):
                 run = runs[name] = _child(command, tag)
-                print(f"[{repeat}] {name:7s}: {run['process_seconds']:7.1f} s wall, {run['cpu_seconds']:7.1f} s CPU, "
+                print(f"[{repeat}] {name:7s}: {run['process_seconds']:7.1f} s wall, {run['cpu_seconds']:7.1f} s CPU "
+                      f"({run['cpu_seconds'] / run['process_seconds']:.2f} cores), "
                       f"peak {run['peak_rss_mb']:6.0f} MB; P {run['precision']:.6f} R {run['recall']:.6f} "
                       f"F {run['fscore']:.6f}" + (f"; stages {run['stages']}" if "stages" in run else ""), flush=True)
             wall_ratios.append(runs["toolbox"]["process_seconds"] / runs["ours"]["process_seconds"])
