@@ -28,7 +28,7 @@ FIXTURES = SHARED / "reference" / "fixtures"
 class Run:
     seconds: float
     peak_gb: float
-    cpu_seconds: float = float("nan")
+    cpu_seconds: float
 
 
 def baseline_missing_reason() -> str | None:

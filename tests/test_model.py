@@ -327,7 +327,7 @@ def _plain_and_lean(reference_state, lean_model=None):
 def test_chunked_inference_is_bit_identical_to_unchunked_inference(monkeypatch, reference_state):
     """Warping in chunks of planes and oneDNN convolutions in slabs give the bits of the same
     inference path run on whole tensors."""
-    from etmvs_cli.model import cost_volume, features, regularizer
+    from etmvs_cli.model import cost_volume, regularizer
 
     monkeypatch.setattr(regularizer, "SLAB_BYTES", 1 << 40)
     monkeypatch.setattr(cost_volume, "WARP_BUDGET_BYTES", 1 << 40)
@@ -346,7 +346,7 @@ def test_inference_stays_within_rounding_of_the_plain_path(monkeypatch, referenc
     """The inference kernels (oneDNN, channel products, 1-row GEMM slabs, the full-resolution
     FPN level tap by tap) and batch norm folded into the convolutions only move probabilities
     by float rounding."""
-    from etmvs_cli.model import cost_volume, features, regularizer
+    from etmvs_cli.model import cost_volume, regularizer
     from etmvs_cli.model.inference import prepare_for_inference
 
     monkeypatch.setattr(regularizer, "COLUMN_BUDGET_BYTES", 4096)

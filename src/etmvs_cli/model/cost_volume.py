@@ -120,25 +120,6 @@ def _warp_planes(src_features: Tensor, grid: Tensor, num_depths: int) -> Tensor:
                          mode="bilinear", padding_mode="zeros", align_corners=True)
 
 
-def _plane_major_correlation(ref_features: Tensor, warped: Tensor, groups: int) -> Tensor:
-    """:func:`group_correlation` of plane-major samples, in its summation order (same bits).
-
-    Args:
-        ref_features: (1, C, H, W); warped: (D, C, H, W).
-
-    Returns:
-        (1, G, D, H, W).
-    """
-    num_depths, channels, height, width = warped.shape
-    per_group = channels // groups
-    ref = ref_features.reshape(1, groups, per_group, 1, height, width)
-    by_group = warped.reshape(num_depths, groups, per_group, height, width).transpose(0, 1).unsqueeze(0)
-    out = torch.mul(by_group[:, :, :, 0], ref[:, :, 0])
-    for channel in range(1, per_group):
-        out.addcmul_(by_group[:, :, :, channel], ref[:, :, channel])
-    return out.div_(per_group)
-
-
 def _source_cost(ref_features: Tensor, src_features: Tensor, rot_pixels: Tensor, trans: Tensor,
                  hypotheses: Tensor, groups: int) -> Tensor:
     """Group correlation of one source view over all hypotheses: (B, G, D, H, W).
@@ -162,8 +143,9 @@ def _source_cost(ref_features: Tensor, src_features: Tensor, rot_pixels: Tensor,
             grid = sampling_grid(rot_pixels[item:item + 1], trans[item:item + 1], chunk, src_height, src_width)
             warped = _warp_planes(src_features[item:item + 1], grid, chunk.shape[1])
             del grid
-            cost[item:item + 1, :, first:first + step] = _plane_major_correlation(
-                ref_features[item:item + 1], warped, groups)
+            # (D, C, H, W) seen as (1, C, D, H, W): a view, whose channel groups are views too
+            cost[item:item + 1, :, first:first + step] = group_correlation(
+                ref_features[item:item + 1], warped.transpose(0, 1).unsqueeze(0), groups)
             del warped
     return cost
 
