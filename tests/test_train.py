@@ -390,10 +390,12 @@ def test_train_command_runs_and_resumes(synth_mvsnet, tmp_path):
     first = CliRunner().invoke(app, ["train", str(synth_mvsnet), "--out", str(run), "--image-size", "64x64",
                                      "--views", "3", "--batch-size", "2", "--max-steps", "1", *common])
     assert first.exit_code == 0, first.output
-    again = CliRunner().invoke(app, ["train", "--resume", str(run), "--max-steps", "2", *common])
+    again = CliRunner().invoke(app, ["train", "--resume", str(run), "--max-steps", "2", "--log-every", "1"])
     assert again.exit_code == 0, again.output
     assert "2 steps" in again.output
     assert [r["step"] for r in _records(run, "train")] == [1, 2]
+    # options not given again keep the run's own values
+    assert [(r["device"], r["workers"]) for r in _records(run, "start")] == [("cpu", 0), ("cpu", 0)]
     assert json.loads((run / "config.json").read_text())["views"] == 3
 
 

@@ -582,7 +582,7 @@ def _execute(config: TrainConfig, run_dir: Path, resume: bool,
     run = _Run(config, run_dir, resume)
     try:
         run.log({"kind": "start", "step": run.step, "resume": resume, "world_size": run.ctx.world,
-                 "device": str(run.device), "amp": config.amp, "train_samples": len(run.train_set),
+                 "device": str(run.device), "workers": config.workers, "amp": config.amp, "train_samples": len(run.train_set),
                  "steps_per_epoch": run.steps_per_epoch})
         return run.run(on_progress)
     finally:
