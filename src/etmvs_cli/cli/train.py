@@ -107,8 +107,8 @@ def train_command(
                 epochs=15 if epochs is None else epochs, lr=lr,
                 warmup_steps=warmup_steps, milestones=tuple(parse_float_list(milestones, "--milestones")),
                 lr_decay=lr_decay, max_minutes=max_minutes, max_steps=max_steps,
-                init=str(init) if init else None, device=device or "auto", amp=amp,
-                workers=4 if workers is None else workers, seed=seed,
+                init=str(init) if init else None, device=device or TrainConfig.device, amp=amp,
+                workers=TrainConfig.workers if workers is None else workers, seed=seed,
                 log_every=log_every, val_every=val_every, val_batches=val_batches,
                 self_supervised=tuple(str(p) for p in self_supervised),
                 self_supervised_weight=self_supervised_weight)
