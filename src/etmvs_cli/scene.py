@@ -7,7 +7,6 @@ the reference test loader does (section 1 of the reference text).
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,7 +17,7 @@ from etmvs_cli.checks import check_depth_range, warn_far_cameras
 from etmvs_cli.errors import InputError
 from etmvs_cli.geometry.cameras import camera_centre, depth_range, resized_shape, scale_intrinsic, stage_projections
 from etmvs_cli.io.mvsnet import CamFile, PairEntry, read_cam, read_pair
-from etmvs_cli.run.local import ordered_map
+from etmvs_cli.run.local import ordered_map, worker_count
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".JPG", ".PNG")
 
@@ -129,7 +128,7 @@ class Scene:
                                  self.root / "images" / f"{view:08d}.jpg")
             image_paths.append(image_path)
         # decoding releases the GIL: the views' images are read side by side
-        decoded = list(ordered_map(read_image_rgb, image_paths, min(len(image_paths), os.cpu_count() or 1)))
+        decoded = list(ordered_map(read_image_rgb, image_paths, min(len(image_paths), worker_count())))
         images, extrinsics, intrinsics, cams = [], [], [], []
         target: tuple[int, int] | None = None
         for view, image in zip(view_ids, decoded):

@@ -9,13 +9,14 @@ order of additions would change.
 
 from __future__ import annotations
 
-import os
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from itertools import pairwise
 from typing import TypeVar
 
 import numpy as np
+
+from etmvs_cli.run.local import worker_count
 
 T = TypeVar("T")
 
@@ -25,15 +26,6 @@ MIN_CHUNK_ROWS = 8192
 #: malloc arena reuses from chunk to chunk: freed chunks of megabytes stay resident there, in
 #: every thread's arena, and add up to a hundred megabytes and more.
 MAX_CHUNK_ROWS = 16_384
-
-
-def worker_count(workers: int = -1) -> int:
-    """``workers`` where it is positive, else every core this process may run on."""
-    if workers >= 1:
-        return workers
-    if hasattr(os, "sched_getaffinity"):
-        return max(1, len(os.sched_getaffinity(0)))
-    return os.cpu_count() or 1
 
 
 def row_slices(

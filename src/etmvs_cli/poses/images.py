@@ -21,6 +21,7 @@ import cv2
 
 from etmvs_cli.errors import InputError
 from etmvs_cli.io.atomic import atomic_path
+from etmvs_cli.run.local import worker_count
 
 #: File suffixes taken for images (compared in lower case).
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp")
@@ -89,7 +90,7 @@ def scan_images(folder: str | Path, min_images: int = MIN_IMAGES) -> ImageFolder
             what = f"the folder is empty (no {kinds} file)"
         raise InputError(f"{what}; point at the folder that holds the photos", root)
     names, sizes, orientations, unreadable = [], {}, {}, []
-    with ThreadPoolExecutor(max_workers=min(8, os.cpu_count() or 1)) as pool:
+    with ThreadPoolExecutor(max_workers=min(8, worker_count())) as pool:
         found = list(pool.map(_stored_size, candidates))
     for path, size in zip(candidates, found):
         if size is None:
@@ -144,7 +145,7 @@ def upright_folder(folder: ImageFolder, out_dir: str | Path, num_threads: int = 
         return folder
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    workers = (os.cpu_count() or 1) if num_threads < 1 else num_threads
+    workers = worker_count(num_threads)
 
     def store(name: str) -> tuple[int, int]:
         if name in turned:

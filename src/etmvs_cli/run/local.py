@@ -10,6 +10,7 @@ releases the GIL inside its kernels, and so do the NumPy and OpenCV file readers
 from __future__ import annotations
 
 import itertools
+import os
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -20,6 +21,16 @@ from etmvs_cli.run.job import ViewJob
 
 Item = TypeVar("Item")
 Result = TypeVar("Result")
+
+
+def worker_count(workers: int = -1) -> int:
+    """``workers`` where it is positive, else every core this process may run on (its CPU
+    affinity, which a container or ``taskset`` can make smaller than ``os.cpu_count()``)."""
+    if workers >= 1:
+        return workers
+    if hasattr(os, "sched_getaffinity"):
+        return max(1, len(os.sched_getaffinity(0)))
+    return os.cpu_count() or 1
 
 
 @contextmanager
