@@ -173,6 +173,44 @@ def test_robust_training_draws_sources_scale_and_jitter_from_the_sample_seed(syn
     np.testing.assert_allclose(a["depth"][3][mask].numpy(), plain["depth"][3][mask].numpy() * ratio, rtol=1e-5)
 
 
+def test_native_crop_cuts_a_random_window_at_the_stored_resolution(synth_mvsnet, tmp_path):
+    layout = MVSNetLayout(synth_mvsnet)
+    spec = layout.specs()[4]
+    stored = layout.image(spec, spec.ref)  # 64 x 96: the 64 x 64 window has 32 columns of room
+    focal = layout.camera(spec, spec.ref).intrinsic[0, 0]
+    dataset = MVSTrainingDataset(layout, SampleOptions(num_views=3, seed=5, crop="native", colour_jitter=0.0, **SIZE))
+    lefts = set()
+    for epoch in range(6):
+        sample = dataset[(epoch, 4)]
+        ref = sample["images"][0].numpy().transpose(1, 2, 0)
+        intrinsic = sample["proj_matrices"][3][0, 1, :3, :3].numpy()
+        left = round(layout.camera(spec, spec.ref).intrinsic[0, 2] - intrinsic[0, 2])
+        np.testing.assert_allclose(ref, stored[:, left:left + 64], atol=1e-6)
+        assert intrinsic[0, 0] == pytest.approx(focal)
+        _check_sample_geometry(sample)
+        lefts.add(left)
+    assert len(lefts) >= 3 and all(0 <= left <= 32 for left in lefts)
+    centred = MVSTrainingDataset(layout, SampleOptions(num_views=3, robust=False, colour_jitter=0.0, crop="native",
+                                                       **SIZE))[4]
+    assert torch.equal(centred["images"], MVSTrainingDataset(layout, FIXED)[4]["images"])
+
+    large = tmp_path / "large"
+    generate(large, SynthOptions(scenes=1, views=3, height=128, width=192, supersample=1, seed=13, lighting_jitter=0.0))
+    layout = MVSNetLayout(large)
+    spec = layout.specs()[0]
+    scaled, native = (MVSTrainingDataset(layout, SampleOptions(num_views=3, robust=False, colour_jitter=0.0, crop=crop,
+                                                               **SIZE))[0] for crop in ("scaled", "native"))
+    stored_focal = layout.camera(spec, spec.ref).intrinsic[0, 0]
+    assert float(native["proj_matrices"][3][0, 1, 0, 0]) == pytest.approx(stored_focal)
+    assert float(scaled["proj_matrices"][3][0, 1, 0, 0]) == pytest.approx(stored_focal / 2)
+    np.testing.assert_allclose(native["images"][0].numpy().transpose(1, 2, 0), layout.image(spec, spec.ref)[32:96, 64:128],
+                               atol=1e-6)
+    truth = layout.reference_depth(spec, layout.camera(spec, spec.ref))
+    np.testing.assert_allclose(native["depth"][3].numpy(), np.where(truth.mask, truth.depth, 0)[32:96, 64:128], rtol=1e-6)
+    with pytest.raises(InputError, match="--crop"):
+        SampleOptions(crop="random")
+
+
 def test_wrong_layouts_name_the_expected_file(synth_mvsnet, tmp_path):
     with pytest.raises(InputError, match=r"Cameras.pair\.txt"):
         DTULayout(synth_mvsnet)

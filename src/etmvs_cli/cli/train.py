@@ -44,6 +44,12 @@ def train_command(
     image_size: str = typer.Option(None, "--image-size",
                                    help="Training size HEIGHTxWIDTH, multiples of 64 (default: the stored size "
                                         "rounded down to 64)."),
+    crop: str = typer.Option("scaled", "--crop",
+                             help="How views reach --image-size: 'scaled' (scaled down to it, centre-cropped to its "
+                                  "shape) or 'native' (a window of that size cut at the stored resolution, at a "
+                                  "random place per sample; the centre for validation): the network then sees the "
+                                  "disparities and texture scale of the larger stored images at the cost of the "
+                                  "smaller size."),
     batch_size: int = typer.Option(4, "--batch-size", "-b", help="Samples per step (per process)."),
     epochs: int = typer.Option(None, "--epochs",
                                help="Epochs (default 15); the learning-rate milestones are in epochs."),
@@ -103,7 +109,7 @@ def train_command(
             config = TrainConfig(
                 data=str(data) if data else None, out=str(out), dataset=dataset, train_list=str(train_list) if train_list else None,
                 val_data=str(val_data) if val_data else None, val_list=str(val_list) if val_list else None,
-                views=views, height=height, width=width, robust=robust, batch_size=batch_size,
+                views=views, height=height, width=width, crop=crop, robust=robust, batch_size=batch_size,
                 epochs=15 if epochs is None else epochs, lr=lr,
                 warmup_steps=warmup_steps, milestones=tuple(parse_float_list(milestones, "--milestones")),
                 lr_decay=lr_decay, max_minutes=max_minutes, max_steps=max_steps,

@@ -40,7 +40,7 @@ from etmvs_cli.device import resolve_device
 from etmvs_cli.errors import CheckpointError, InputError, TrainingError
 from etmvs_cli.io.atomic import write_text_atomic
 from etmvs_cli.model import ETMVSNet, load_checkpoint, save_checkpoint
-from etmvs_cli.training.datasets import MVSTrainingDataset, SampleOptions, open_layout
+from etmvs_cli.training.datasets import CROP_MODES, MVSTrainingDataset, SampleOptions, open_layout
 from etmvs_cli.training.loss import cascade_loss
 from etmvs_cli.training.metrics import depth_metrics, stage_range_misses
 from etmvs_cli.training.plot import plot_curves
@@ -58,7 +58,8 @@ class TrainConfig:
     Data: ``data`` (root), ``dataset`` (``auto``/``mvsnet``/``dtu``/``blendedmvs``),
     ``train_list``; optional validation set ``val_data``/``val_list`` (same layout kind).
     Samples: ``views`` per sample, ``height``/``width`` (``None``: stored size rounded down to
-    64), ``robust`` training. Optimiser: Adam ``lr``, ``warmup_steps`` from ``lr *
+    64), ``crop`` (``scaled``: views scaled to that size; ``native``: windows of that size cut
+    at the stored resolution), ``robust`` training. Optimiser: Adam ``lr``, ``warmup_steps`` from ``lr *
     warmup_start``, ``lr_decay`` at ``milestones`` (epochs), ``epochs``, ``batch_size`` per
     process. Budget: ``max_minutes`` of training (the schedule's epochs are then spread over
     whichever ends first, the epochs or the time), ``max_steps``. ``init``: weights to start
@@ -80,6 +81,7 @@ class TrainConfig:
     height: int | None = None
     width: int | None = None
     robust: bool = True
+    crop: str = "scaled"
     batch_size: int = 4
     epochs: int = 15
     lr: float = 1e-3
@@ -110,6 +112,8 @@ class TrainConfig:
             raise InputError(f"--lr must be positive, got {self.lr}")
         if self.max_minutes is not None and self.max_minutes <= 0:
             raise InputError(f"--max-minutes must be positive, got {self.max_minutes}")
+        if self.crop not in CROP_MODES:
+            raise InputError(f"--crop must be one of {', '.join(CROP_MODES)}, got {self.crop!r}")
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -206,7 +210,7 @@ def _forward(model: torch.nn.Module, batch: dict) -> list:
 
 def _sample_options(config: TrainConfig, robust: bool) -> SampleOptions:
     return SampleOptions(num_views=config.views, height=config.height, width=config.width, robust=robust,
-                         colour_jitter=0.5 if robust else 0.0, seed=config.seed)
+                         colour_jitter=0.5 if robust else 0.0, seed=config.seed, crop=config.crop)
 
 
 def _dataset(config: TrainConfig, root: str, list_file: str | None, robust: bool) -> MVSTrainingDataset:

@@ -79,15 +79,23 @@ class Layout(abc.ABC):
         return 1.0
 
 
+#: How a view is brought to the training size: scaled to it, or a window cut at the stored resolution.
+CROP_MODES = ("scaled", "native")
+
+
 @dataclass
 class SampleOptions:
     """How samples are built.
 
     ``num_views``: reference plus sources. ``height``/``width``: the training size (multiples
     of 64); ``None`` takes the stored size rounded down to 64. Views are scaled to cover that
-    size and centre-cropped. ``robust``: random sources among the pair line and a random scene
-    scale in ``scale_range`` (else the first sources, scale 1). ``colour_jitter``: brightness
-    and contrast factors drawn in ``[1 - j, 1 + j]`` per view, applied in random order.
+    size and centre-cropped (``crop="scaled"``), or, with ``crop="native"``, a window of that
+    size is cut from the views at their stored resolution, at one random place per sample when
+    ``robust`` (the same fractional place in every view) and at the centre otherwise; views
+    smaller than the window are scaled up to cover it. ``robust``: random sources among the
+    pair line and a random scene scale in ``scale_range`` (else the first sources, scale 1).
+    ``colour_jitter``: brightness and contrast factors drawn in ``[1 - j, 1 + j]`` per view,
+    applied in random order.
     """
 
     num_views: int = 5
@@ -98,8 +106,11 @@ class SampleOptions:
     colour_jitter: float = 0.5
     epipolar_labels: bool = True
     seed: int = 0
+    crop: str = "scaled"
 
     def __post_init__(self) -> None:
+        if self.crop not in CROP_MODES:
+            raise InputError(f"--crop must be one of {', '.join(CROP_MODES)}, got {self.crop!r}")
         if self.num_views < 2:
             raise InputError(f"--views must be at least 2 (a reference and a source), got {self.num_views}")
         for name in ("height", "width"):
@@ -147,20 +158,25 @@ def training_size(height: int, width: int, options: SampleOptions) -> tuple[int,
     return out_h, out_w
 
 
-def fit_to_size(image: np.ndarray, intrinsic: np.ndarray, size: tuple[int, int],
-                nearest: bool = False) -> tuple[np.ndarray, np.ndarray]:
-    """Scale ``image`` (H, W[, C]) to cover ``size`` (h, w), centre-crop it, and adjust the
-    (3, 3) ``intrinsic`` the same way. Bilinear, or nearest-neighbour with ``nearest``."""
+def fit_to_size(image: np.ndarray, intrinsic: np.ndarray, size: tuple[int, int], nearest: bool = False,
+                native: bool = False, anchor: tuple[float, float] = (0.5, 0.5)) -> tuple[np.ndarray, np.ndarray]:
+    """Bring ``image`` (H, W[, C]) to ``size`` (h, w) and adjust the (3, 3) ``intrinsic`` the
+    same way: scaled to cover ``size`` (or, with ``native``, kept at its resolution when it
+    already covers it), then cropped. ``anchor``: where the crop sits, as (top, left)
+    fractions of the room left (0.5, 0.5: the centre). Bilinear, or nearest-neighbour with
+    ``nearest``."""
     height, width = image.shape[:2]
     out_h, out_w = size
     if (height, width) != (out_h, out_w):
         scale = max(out_h / height, out_w / width)
+        if native:
+            scale = max(scale, 1.0)
         new_h, new_w = max(out_h, int(round(height * scale))), max(out_w, int(round(width * scale)))
         if (new_h, new_w) != (height, width):
             method = cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR
             image = cv2.resize(image, (new_w, new_h), interpolation=method)
             intrinsic = scale_intrinsic(intrinsic, new_w / width, new_h / height)
-        top, left = (new_h - out_h) // 2, (new_w - out_w) // 2
+        top, left = round((new_h - out_h) * anchor[0]), round((new_w - out_w) * anchor[1])
         image = image[top : top + out_h, left : left + out_w]
         intrinsic = np.array(intrinsic, copy=True)
         intrinsic[0, 2] -= left
@@ -228,6 +244,8 @@ class MVSTrainingDataset(Dataset):
         scale = self.layout.unit_scale(spec, ref_cam)
         if options.robust:
             scale *= float(rng.uniform(*options.scale_range))
+        native = options.crop == "native"
+        anchor = (float(rng.uniform()), float(rng.uniform())) if native and options.robust else (0.5, 0.5)
         images, extrinsics, intrinsics = [], [], []
         size = None
         for view in view_ids:
@@ -235,7 +253,8 @@ class MVSTrainingDataset(Dataset):
             cam = ref_cam if view == spec.ref and not images else self.layout.camera(spec, view)
             if size is None:
                 size = training_size(*image.shape[:2], options)
-            image, intrinsic = fit_to_size(image, cam.intrinsic.astype(np.float32), size)
+            image, intrinsic = fit_to_size(image, cam.intrinsic.astype(np.float32), size, native=native,
+                                           anchor=anchor)
             if options.colour_jitter > 0 and options.robust:
                 image = jitter_colour(image, rng, options.colour_jitter)
             extrinsic = cam.extrinsic.astype(np.float32)
@@ -244,8 +263,10 @@ class MVSTrainingDataset(Dataset):
             extrinsics.append(extrinsic)
             intrinsics.append(intrinsic)
         truth = self.layout.reference_depth(spec, ref_cam)
-        depth, _ = fit_to_size(truth.depth.astype(np.float32), ref_cam.intrinsic, size, nearest=True)
-        mask, _ = fit_to_size(truth.mask.astype(np.uint8), ref_cam.intrinsic, size, nearest=True)
+        depth, _ = fit_to_size(truth.depth.astype(np.float32), ref_cam.intrinsic, size, nearest=True, native=native,
+                               anchor=anchor)
+        mask, _ = fit_to_size(truth.mask.astype(np.uint8), ref_cam.intrinsic, size, nearest=True, native=native,
+                              anchor=anchor)
         depth = depth * np.float32(scale)
         mask = (mask > 0) & np.isfinite(depth) & (depth > 0)
         depth = np.where(mask, depth, 0.0).astype(np.float32)
@@ -289,6 +310,7 @@ def read_list_file(path: str | Path) -> list[str]:
 
 
 __all__ = [
+    "CROP_MODES",
     "Layout",
     "MVSTrainingDataset",
     "ReferenceDepth",
