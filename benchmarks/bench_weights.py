@@ -9,7 +9,9 @@ ground truth; per reference view every method gets the same five views, cameras 
   over the sources, 192 planes uniform in inverse depth over the same range, winner takes all.
 
 Reported: share of valid pixels within 1% (and 2%) of the true depth, mean relative error,
-and the ratios against the plane sweep. With ``--real DIR`` (an MVSNet-layout scene, e.g. the
+and the ratios against the plane sweep; for the networks, per cascade stage, the share of
+pixels whose true depth lies outside the stage's hypotheses (the next stage searches only
+around this one's depth, so a miss before the last stage is not repaired). With ``--real DIR`` (an MVSNet-layout scene, e.g. the
 dino fixture), which has no ground-truth depth, each method's maps are also scored by
 multi-view agreement: the share of pixels whose depth reprojects through at least two of the
 first four sources within 1 pixel and 1% depth (the fusion check). With ``--fuse`` the
@@ -82,8 +84,9 @@ from etmvs_cli.device import resolve_device  # noqa: E402
 from etmvs_cli.evaluation.depth_metrics import depth_error_metrics  # noqa: E402
 from etmvs_cli.geometry.reprojection import reproject_through_sources, reprojection_errors, round_trip_cameras  # noqa: E402
 from etmvs_cli.model import ETMVSNet, load_checkpoint  # noqa: E402
-from etmvs_cli.training.calibration import CalibrationTable, choose_threshold, predict_sample  # noqa: E402
+from etmvs_cli.training.calibration import CalibrationTable, choose_threshold, predict_stages  # noqa: E402
 from etmvs_cli.training.datasets import MVSNetLayout, MVSTrainingDataset, SampleOptions  # noqa: E402
+from etmvs_cli.training.metrics import range_miss  # noqa: E402
 from etmvs_cli.training.synth import SynthOptions, generate  # noqa: E402
 from etmvs_cli.weights import default_weights  # noqa: E402
 
@@ -137,14 +140,24 @@ def plane_sweep_zncc(images: torch.Tensor, proj: torch.Tensor, depth_min: float,
     return best_depth.float()
 
 
-def network_depth(model: torch.nn.Module, sample: dict, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
-    """Final-stage depth and confidence, (H, W) each, of the network on one sample."""
-    return predict_sample(model, sample, device)
+def network_depth(model: torch.nn.Module, sample: dict, device: torch.device) -> tuple:
+    """``(depth, confidence, misses)`` of the network on one sample: the final stage's depth and
+    confidence, (H, W) each, and, where the sample has ground truth, per stage the valid pixels
+    and how many of them lie outside that stage's search range ((4, 2) int64; else None)."""
+    stages = predict_stages(model, sample, device)
+    misses = None
+    if "depth" in sample:
+        misses = torch.zeros(len(stages), 2, dtype=torch.int64)
+        for index, (stage, gt, mask) in enumerate(zip(stages, sample["depth"], sample["mask"])):
+            valid = int((mask > 0.5).sum())
+            misses[index] = torch.tensor([valid, round(float(range_miss(stage.hypotheses.cpu(), gt[None], mask[None])) * valid)])
+    final = stages[-1]
+    return final.depth[0].float().cpu(), final.confidence[0].float().cpu(), misses
 
 
 def _depth_and_confidence(result) -> tuple[torch.Tensor, torch.Tensor | None]:
     """A method's ``(depth, confidence or None)``: the plane sweep has no confidence."""
-    return result if isinstance(result, tuple) else (result, None)
+    return result[:2] if isinstance(result, tuple) else (result, None)
 
 
 def _accumulate(totals: dict, name: str, metrics: dict) -> None:
@@ -168,13 +181,17 @@ def held_out(data: Path, methods: dict, device: torch.device) -> dict:
     totals: dict = {}
     timing: dict = {}
     tables: dict[str, CalibrationTable] = {}
+    misses: dict[str, torch.Tensor] = {}
     for index in chosen:
         sample = dataset[index]
         gt, mask = sample["depth"][3], sample["mask"][3] > 0.5
         for name, method in methods.items():
             started = time.perf_counter()
-            depth, confidence = _depth_and_confidence(method(sample))
+            result = method(sample)
             timing[name] = timing.get(name, 0.0) + time.perf_counter() - started
+            depth, confidence = _depth_and_confidence(result)
+            if isinstance(result, tuple) and len(result) > 2 and result[2] is not None:
+                misses[name] = misses.get(name, 0) + result[2]
             _accumulate(totals, name, depth_error_metrics(depth, gt, mask))
             if confidence is not None:
                 tables.setdefault(name, CalibrationTable()).add(confidence, depth, gt, mask)
@@ -182,7 +199,8 @@ def held_out(data: Path, methods: dict, device: torch.device) -> dict:
         for key in ("within_1pct", "within_2pct", "rel_error"):
             entry[key] /= entry["pixels"]
         entry["seconds_per_view"] = timing[name] / len(chosen)
-    return {"views": len(chosen), "methods": totals, "calibration": tables}
+    return {"views": len(chosen), "methods": totals, "calibration": tables,
+            "range_misses": {name: (m[:, 1] / m[:, 0].clamp(min=1)).tolist() for name, m in misses.items()}}
 
 
 def agreement(scene_dir: Path, depth_fn, max_h: int, max_w: int, views: int,
@@ -305,6 +323,12 @@ def main() -> int:
                   if base else "")
         print(f"{name:<16} {m['within_1pct']:>10.4f} {m['within_2pct']:>10.4f} {m['rel_error']:>13.4f} "
               f"{m['seconds_per_view']:>8.2f}" + ratios)
+    if result["range_misses"]:
+        print("\nshare of valid pixels whose true depth lies outside each stage's search range (the next stage "
+              "searches only around this one's depth)")
+        print(f"{'method':<16}" + "".join(f" {f'stage {s + 1}':>8}" for s in range(4)))
+        for name, shares in result["range_misses"].items():
+            print(f"{name:<16}" + "".join(f" {share:>8.4f}" for share in shares))
     for name, table in result["calibration"].items():
         threshold = choose_threshold(table)
         kept, right = table.kept_above(threshold)

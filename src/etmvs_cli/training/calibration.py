@@ -103,11 +103,17 @@ def calibrate(model: torch.nn.Module, samples, device: torch.device | str = "cpu
     return table
 
 
+def predict_stages(model: torch.nn.Module, sample: dict, device: torch.device) -> list:
+    """The four :class:`~etmvs_cli.model.etmvsnet.StageOutput` (batch of one, on ``device``,
+    stage 1 first) of ``model`` on one training-loader sample (with its epipolar labels)."""
+    with torch.inference_mode():
+        return model(sample["images"][None].to(device), [p[None].to(device) for p in sample["proj_matrices"]],
+                     sample["depth_min"].reshape(1).to(device), sample["depth_max"].reshape(1).to(device),
+                     epipolar_labels=[[r[None], s[None]] for r, s in sample["epipolar_labels"]])
+
+
 def predict_sample(model: torch.nn.Module, sample: dict, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
     """Final-stage depth and confidence, (H, W) each on the CPU, of ``model`` on one
     training-loader sample (with its epipolar labels)."""
-    with torch.inference_mode():
-        final = model(sample["images"][None].to(device), [p[None].to(device) for p in sample["proj_matrices"]],
-                      sample["depth_min"].reshape(1).to(device), sample["depth_max"].reshape(1).to(device),
-                      epipolar_labels=[[r[None], s[None]] for r, s in sample["epipolar_labels"]])[-1]
+    final = predict_stages(model, sample, device)[-1]
     return final.depth[0].float().cpu(), final.confidence[0].float().cpu()
