@@ -18,7 +18,7 @@ from etmvs_cli.cli import app
 from etmvs_cli.depth import DepthOptions, run_depth
 from etmvs_cli.errors import InputError
 from etmvs_cli.fusion import FusionOptions, fuse_cloud
-from etmvs_cli.model import ETMVSNet, save_checkpoint
+from etmvs_cli.model import ETMVSNet, load_checkpoint, save_checkpoint
 from etmvs_cli.preview import contact_sheet
 from etmvs_cli.scene import Scene
 from etmvs_cli.training.calibration import CalibrationTable, choose_threshold
@@ -36,6 +36,7 @@ from etmvs_cli.training.synth import SynthOptions, generate
 from etmvs_cli.training.synth.photos import SCIKIT_IMAGE_PHOTOS, find_photos, photo_texture
 from etmvs_cli.training.synth.textures import TextureStyle, draw_texture, make_texture
 from etmvs_cli.training.trainer import TrainConfig, train
+from etmvs_cli.weights import default_weights
 from etmvs_cli.weights.record import WEIGHTS_RECORD, workspace_fusion_conf, write_weights_record
 
 
@@ -244,3 +245,16 @@ def test_contact_sheet_labels_read_on_a_bright_sky(tmp_path):
     box = sheet[6:32, 4:120].astype(int)
     assert np.median(box) < 120  # a dark box behind the label
     assert box.max() > 200  # and the white text on it
+
+
+def test_the_bundled_weights_load_in_the_authors_format_with_their_card():
+    path = default_weights()
+    assert path is not None and path.stat().st_size <= 5 * 1024 * 1024
+    content = torch.load(path, map_location="cpu", weights_only=False)
+    assert len(content["model"]) == 344 and "epoch" in content
+    card = content["etmvs"]
+    assert card["name"] == path.stem
+    assert 0.0 < card["fusion_conf"] < 1.0
+    assert len(card["calibration"]["bins"]) == len(card["calibration"]["within_1pct"]) == 10
+    model = load_checkpoint(path)
+    assert sum(p.numel() for p in model.parameters()) == 1_091_516
