@@ -258,13 +258,13 @@ def test_a_killed_driver_leaves_a_workspace_a_rerun_finishes(ray_head, scene, re
     finally:
         driver.send_signal(signal.SIGKILL)
         driver.wait(timeout=30)
-    written_before = len(_finished_views(out))
-    assert written_before < NUM_VIEWS
-
     deadline = time.monotonic() + 60  # the driver's workers go with it
     while _view_workers(head.pid):
         assert time.monotonic() < deadline, "workers outlived their driver"
         time.sleep(0.5)
+    # counted once the workers are gone: one that was writing a view when the driver died may finish it
+    written_before = len(_finished_views(out))
+    assert written_before < NUM_VIEWS
 
     result = run_cli("depth", scene, "--out", out, *DEPTH_ARGS, "--cluster", "ray", "--ray-address", address,
                      *WORKER_ARGS)
