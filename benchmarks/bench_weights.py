@@ -143,14 +143,12 @@ def plane_sweep_zncc(images: torch.Tensor, proj: torch.Tensor, depth_min: float,
 def network_depth(model: torch.nn.Module, sample: dict, device: torch.device) -> tuple:
     """``(depth, confidence, misses)`` of the network on one sample: the final stage's depth and
     confidence, (H, W) each, and, where the sample has ground truth, per stage the valid pixels
-    and how many of them lie outside that stage's search range ((4, 2) int64; else None)."""
+    and the share of them outside that stage's search range ((4, 2) float64; else None)."""
     stages = predict_stages(model, sample, device)
     misses = None
     if "depth" in sample:
-        misses = torch.zeros(len(stages), 2, dtype=torch.int64)
-        for index, (stage, gt, mask) in enumerate(zip(stages, sample["depth"], sample["mask"])):
-            valid = int((mask > 0.5).sum())
-            misses[index] = torch.tensor([valid, round(float(range_miss(stage.hypotheses.cpu(), gt[None], mask[None])) * valid)])
+        misses = torch.tensor([[float((mask > 0.5).sum()), float(range_miss(stage.hypotheses.cpu(), gt[None], mask[None]))]
+                               for stage, gt, mask in zip(stages, sample["depth"], sample["mask"])], dtype=torch.float64)
     final = stages[-1]
     return final.depth[0].float().cpu(), final.confidence[0].float().cpu(), misses
 
@@ -191,7 +189,8 @@ def held_out(data: Path, methods: dict, device: torch.device) -> dict:
             timing[name] = timing.get(name, 0.0) + time.perf_counter() - started
             depth, confidence = _depth_and_confidence(result)
             if isinstance(result, tuple) and len(result) > 2 and result[2] is not None:
-                misses[name] = misses.get(name, 0) + result[2]
+                pixels, share = result[2].unbind(1)
+                misses[name] = misses.get(name, 0) + torch.stack([pixels, pixels * share], 1)
             _accumulate(totals, name, depth_error_metrics(depth, gt, mask))
             if confidence is not None:
                 tables.setdefault(name, CalibrationTable()).add(confidence, depth, gt, mask)

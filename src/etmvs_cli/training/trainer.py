@@ -40,7 +40,7 @@ from etmvs_cli.device import resolve_device
 from etmvs_cli.errors import CheckpointError, InputError, TrainingError
 from etmvs_cli.io.atomic import write_text_atomic
 from etmvs_cli.model import ETMVSNet, load_checkpoint, save_checkpoint
-from etmvs_cli.training.datasets import CROP_MODES, MVSTrainingDataset, SampleOptions, open_layout
+from etmvs_cli.training.datasets import MVSTrainingDataset, SampleOptions, open_layout
 from etmvs_cli.training.loss import cascade_loss
 from etmvs_cli.training.metrics import depth_metrics, stage_range_misses
 from etmvs_cli.training.plot import plot_curves
@@ -112,8 +112,6 @@ class TrainConfig:
             raise InputError(f"--lr must be positive, got {self.lr}")
         if self.max_minutes is not None and self.max_minutes <= 0:
             raise InputError(f"--max-minutes must be positive, got {self.max_minutes}")
-        if self.crop not in CROP_MODES:
-            raise InputError(f"--crop must be one of {', '.join(CROP_MODES)}, got {self.crop!r}")
 
     def to_json(self) -> dict:
         return asdict(self)

@@ -6,7 +6,7 @@ from pathlib import Path
 
 from etmvs_cli.errors import InputError
 from etmvs_cli.training.datasets.blendedmvs import BlendedMVSLayout
-from etmvs_cli.training.datasets.core import CROP_MODES, Layout, MVSTrainingDataset, SampleOptions, SampleSpec
+from etmvs_cli.training.datasets.core import Layout, MVSTrainingDataset, SampleOptions, SampleSpec
 from etmvs_cli.training.datasets.dtu import DTULayout
 from etmvs_cli.training.datasets.mvsnet import MVSNetLayout
 
@@ -44,7 +44,6 @@ def open_layout(kind: str, root: str | Path, list_file: str | Path | None = None
 
 
 __all__ = [
-    "CROP_MODES",
     "BlendedMVSLayout",
     "DTULayout",
     "LAYOUT_NAMES",

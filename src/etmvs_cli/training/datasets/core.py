@@ -310,7 +310,6 @@ def read_list_file(path: str | Path) -> list[str]:
 
 
 __all__ = [
-    "CROP_MODES",
     "Layout",
     "MVSTrainingDataset",
     "ReferenceDepth",
