@@ -250,8 +250,6 @@ def fused_share(scene, view_sets: dict, maps: dict, confidences: dict, agrees: d
     """Write the maps as the workspace ``etmvs depth`` would (weights.json included), fuse it as
     ``etmvs fuse`` does (``conf``: its --conf, ``None`` for its defaults) and count the kept
     pixels and how many of them agree."""
-    import numpy as np
-
     from etmvs_cli.depth import write_view_outputs
     from etmvs_cli.fusion import FusionOptions, fuse_cloud
     from etmvs_cli.weights.record import write_weights_record

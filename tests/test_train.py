@@ -389,11 +389,15 @@ def test_an_init_checkpoint_that_does_not_fit_is_refused(synth_mvsnet, tmp_path)
         train(_config(synth_mvsnet, tmp_path / "run", init=str(path), max_steps=1))
 
 
-def test_train_command_reports_a_wrong_layout(synth_mvsnet, tmp_path):
-    result = CliRunner().invoke(app, ["train", str(synth_mvsnet), "--dataset", "dtu", "--out", str(tmp_path / "r"),
-                                      "--device", "cpu"])
+@pytest.mark.parametrize("args, named", [(["--dataset", "dtu"], "Cameras/pair.txt"),
+                                         (["--crop", "zoomed"], "zoomed"),
+                                         (["--views", "1"], "views")])
+def test_train_command_refuses_bad_settings_before_writing_a_run(synth_mvsnet, tmp_path, args, named):
+    run = tmp_path / "r"
+    result = CliRunner().invoke(app, ["train", str(synth_mvsnet), *args, "--out", str(run), "--device", "cpu"])
     assert result.exit_code == 1
-    assert "Cameras/pair.txt" in result.output and "Traceback" not in result.output
+    assert named in result.output and "Traceback" not in result.output
+    assert not run.exists()
 
 
 @pytest.mark.slow

@@ -558,9 +558,6 @@ def train(config: TrainConfig, on_progress: Callable[[TrainProgress], None] | No
     if (run_dir / "last.ckpt").exists():
         raise InputError("the run folder already holds a run; continue it with --resume, or pick another --out",
                          run_dir)
-    if int(os.environ.get("RANK", "0")) == 0:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        write_text_atomic(run_dir / "config.json", json.dumps(config.to_json(), indent=1) + "\n")
     return _execute(config, run_dir, resume=False, on_progress=on_progress)
 
 
@@ -582,6 +579,11 @@ def resume(run_dir: str | Path, overrides: dict | None = None,
 def _execute(config: TrainConfig, run_dir: Path, resume: bool,
              on_progress: Callable[[TrainProgress], None] | None) -> TrainResult:
     run = _Run(config, run_dir, resume)
+    if not resume and run.ctx.main:
+        # Written once the settings and the data have been checked, so that a run refused for
+        # bad input leaves no folder behind that looks like a run.
+        run_dir.mkdir(parents=True, exist_ok=True)
+        write_text_atomic(run_dir / "config.json", json.dumps(config.to_json(), indent=1) + "\n")
     try:
         run.log({"kind": "start", "step": run.step, "resume": resume, "world_size": run.ctx.world,
                  "device": str(run.device), "workers": config.workers, "amp": config.amp, "train_samples": len(run.train_set),
