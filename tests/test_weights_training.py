@@ -21,6 +21,13 @@ from etmvs_cli.fusion import FusionOptions, fuse_cloud
 from etmvs_cli.model import ETMVSNet, load_checkpoint, save_checkpoint
 from etmvs_cli.preview import contact_sheet
 from etmvs_cli.scene import Scene
+from etmvs_cli.training.adapt import (
+    ADAPT_ANCHOR,
+    ADAPT_ANCHOR_SCENES,
+    ADAPT_ANCHOR_VIEWS,
+    ADAPT_RUN,
+    adapt_size,
+)
 from etmvs_cli.training.calibration import CalibrationTable, choose_threshold
 from etmvs_cli.training.datasets import MVSNetLayout, MVSTrainingDataset, SampleOptions
 from etmvs_cli.training.self_supervised import (
@@ -218,6 +225,15 @@ def test_self_supervised_training_and_adapting_on_real_photos(fixtures_dir, tmp_
     run_depth(scene, out, options)
     record = json.loads((out / "adapt.json").read_text())
     assert record["steps"] >= 1 and (out / "adapted.ckpt").is_file()
+    # the anchor: synthetic scenes at the adaptation size, textured from the scene's own photos,
+    # whose depth loss is the supervised part of every step
+    assert record["anchor_scenes"] == ADAPT_ANCHOR_SCENES
+    synth = json.loads((out / ADAPT_ANCHOR / "synth.json").read_text())
+    assert sorted(synth["texture_sources"]) == sorted(str(p) for p in (scene / "images").iterdir())
+    assert (synth["height"], synth["width"]) == adapt_size(Scene(scene))
+    start, *windows = [json.loads(line) for line in (out / ADAPT_RUN / "log.jsonl").read_text().splitlines()]
+    assert start["train_samples"] == ADAPT_ANCHOR_SCENES * ADAPT_ANCHOR_VIEWS
+    assert all(w["loss"] > w["loss_stage1"] > 0 for w in windows if w["kind"] == "train")
     weights = json.loads((out / WEIGHTS_RECORD).read_text())
     assert weights["weights"] == str(out / "adapted.ckpt") and weights["fusion_conf"] == 0.3
     stamp = (out / "adapted.ckpt").stat().st_mtime_ns

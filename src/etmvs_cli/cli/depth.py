@@ -27,7 +27,7 @@ def depth(
     depth_ratios: str = typer.Option("0.5,0.5,0.5,0.5", "--depth-ratios", help="Half-width of each refined search range in hypothesis intervals of the stage before it; value i sets stage i+2's range (the authors' indexing, so the last value is unused)."),
     confidence: str = typer.Option("final", "--confidence", help="final: the last stage's probability (DTU); product: the product of the four stages' (the authors' Tanks and Temples scripts, Lighthouse excepted)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Recompute views whose outputs already exist (default: skip them, so an interrupted run resumes)."),
-    adapt: float = typer.Option(0.0, "--adapt", help="First fine-tune a copy of the weights on this scene's own views for at most this many minutes (self-supervised: photometric, smoothness and multi-view consistency losses), kept as OUT/adapted.ckpt and reused on a rerun; 0: no adaptation."),
+    adapt: float = typer.Option(0.0, "--adapt", help="First fine-tune a copy of the weights on this scene's own views for at most this many minutes (self-supervised: photometric, smoothness and multi-view consistency losses, with the depth loss on a few synthetic scenes textured with its photos so that the weights do not drift), kept as OUT/adapted.ckpt and reused on a rerun; 0: no adaptation."),
     cluster: str = CLUSTER_OPT,
     ray_address: str = RAY_ADDRESS_OPT,
     ray_actors: int = RAY_ACTORS_OPT,

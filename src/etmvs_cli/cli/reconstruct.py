@@ -136,7 +136,7 @@ def reconstruct(
     max_height: int = typer.Option(864, "--max-height", help="Largest network input height for the depth stage."),
     num_views: int = typer.Option(5, "--num-views", "-n", help="Views per depth estimate: the reference and its best N-1 sources."),
     conf: float = typer.Option(None, "--conf", help="Fusion confidence threshold (default: the one the weights' card recommends, from their calibration; 0.55, the DTU preset, for weights without one)."),
-    adapt: float = typer.Option(0.0, "--adapt", help="Before the depth maps, fine-tune a copy of the weights on the scene's own views for at most this many minutes (self-supervised); the copy is kept as WS/depth/adapted.ckpt and reported in summary.json. 0: no adaptation."),
+    adapt: float = typer.Option(0.0, "--adapt", help="Before the depth maps, fine-tune a copy of the weights on the scene's own views for at most this many minutes (self-supervised, held by the depth loss on a few synthetic scenes textured with its photos); the copy is kept as WS/depth/adapted.ckpt and reported in summary.json. 0: no adaptation."),
     mesh: bool = typer.Option(True, "--mesh/--no-mesh", help="Mesh the fused cloud (Poisson) as the last stage."),
     mesh_depth: int = typer.Option(None, "--mesh-depth", help="Poisson octree depth (default: the mesher's)."),
     from_stage: str = FROM_OPT,
