@@ -68,6 +68,9 @@ def _parse() -> argparse.Namespace:
                         help="with --real: fuse each network's maps with etmvs fuse's defaults and report what is kept")
     parser.add_argument("--fuse-conf", type=float, action="append", default=[],
                         help="with --fuse: also fuse at this confidence threshold (repeatable), e.g. a calibrated one")
+    parser.add_argument("--worst", type=int, default=0,
+                        help="also list the N held-out views of the largest mean relative error of --weights, "
+                             "with every method's figures on them")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--device", default="cpu")
     return parser.parse_args()
@@ -180,9 +183,12 @@ def held_out(data: Path, methods: dict, device: torch.device) -> dict:
     timing: dict = {}
     tables: dict[str, CalibrationTable] = {}
     misses: dict[str, torch.Tensor] = {}
+    per_view: list[dict] = []
     for index in chosen:
         sample = dataset[index]
         gt, mask = sample["depth"][3], sample["mask"][3] > 0.5
+        spec = dataset.specs[index]
+        per_view.append({"view": f"{spec.scene} view {spec.ref}"})
         for name, method in methods.items():
             started = time.perf_counter()
             result = method(sample)
@@ -191,14 +197,16 @@ def held_out(data: Path, methods: dict, device: torch.device) -> dict:
             if isinstance(result, tuple) and len(result) > 2 and result[2] is not None:
                 pixels, share = result[2].unbind(1)
                 misses[name] = misses.get(name, 0) + torch.stack([pixels, pixels * share], 1)
-            _accumulate(totals, name, depth_error_metrics(depth, gt, mask))
+            metrics = depth_error_metrics(depth, gt, mask)
+            _accumulate(totals, name, metrics)
+            per_view[-1][name] = metrics
             if confidence is not None:
                 tables.setdefault(name, CalibrationTable()).add(confidence, depth, gt, mask)
     for name, entry in totals.items():
         for key in ("within_1pct", "within_2pct", "rel_error"):
             entry[key] /= entry["pixels"]
         entry["seconds_per_view"] = timing[name] / len(chosen)
-    return {"views": len(chosen), "methods": totals, "calibration": tables,
+    return {"views": len(chosen), "methods": totals, "calibration": tables, "per_view": per_view,
             "range_misses": {name: (m[:, 1] / m[:, 0].clamp(min=1)).tolist() for name, m in misses.items()}}
 
 
@@ -320,6 +328,15 @@ def main() -> int:
                   if base else "")
         print(f"{name:<16} {m['within_1pct']:>10.4f} {m['within_2pct']:>10.4f} {m['rel_error']:>13.4f} "
               f"{m['seconds_per_view']:>8.2f}" + ratios)
+    if ARGS.worst:
+        names = list(result["methods"])
+        worst = sorted((v for v in result["per_view"] if "trained" in v),
+                       key=lambda v: -v["trained"]["rel_error"])[: ARGS.worst]
+        print(f"\nthe {len(worst)} views of the largest mean relative error of trained: within 1% / mean rel err")
+        print(f"{'view':<24}" + "".join(f" {name[:20]:>21}" for name in names))
+        for v in worst:
+            print(f"{v['view']:<24}" + "".join(
+                f" {v[n]['within_1pct']:>10.3f} {v[n]['rel_error']:>10.3f}" if n in v else f" {'':>21}" for n in names))
     if result["range_misses"]:
         print("\nshare of valid pixels whose true depth lies outside each stage's search range (the next stage "
               "searches only around this one's depth)")
