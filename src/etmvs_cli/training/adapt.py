@@ -126,9 +126,9 @@ def adapt_to_scene(scene_dir: str | Path, weights: str | Path, out_dir: str | Pa
         import shutil
 
         shutil.rmtree(run_dir)
-    started = time.monotonic()
+    rendering_started = time.monotonic()
     anchor = render_anchor(scene, out_dir / ADAPT_ANCHOR, height, width, anchor_scenes) if anchor_scenes else None
-    anchor_seconds = time.monotonic() - started
+    anchor_seconds = time.monotonic() - rendering_started
     config = TrainConfig(data=str(anchor) if anchor else None, dataset="mvsnet",
                          self_supervised=(str(scene.root),), out=str(run_dir), init=str(weights),
                          views=min(num_views, max(2, len(scene.view_ids))), height=height, width=width,
