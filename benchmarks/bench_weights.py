@@ -146,12 +146,16 @@ def plane_sweep_zncc(images: torch.Tensor, proj: torch.Tensor, depth_min: float,
 def network_depth(model: torch.nn.Module, sample: dict, device: torch.device) -> tuple:
     """``(depth, confidence, misses)`` of the network on one sample: the final stage's depth and
     confidence, (H, W) each, and, where the sample has ground truth, per stage the valid pixels
-    and the share of them outside that stage's search range ((4, 2) float64; else None)."""
+    and how many of them lie outside that stage's search range ((4, 2) float64, so that
+    views add up; else None)."""
     stages = predict_stages(model, sample, device)
     misses = None
     if "depth" in sample:
-        misses = torch.tensor([[float((mask > 0.5).sum()), float(range_miss(stage.hypotheses.cpu(), gt[None], mask[None]))]
-                               for stage, gt, mask in zip(stages, sample["depth"], sample["mask"])], dtype=torch.float64)
+        rows = []
+        for stage, gt, mask in zip(stages, sample["depth"], sample["mask"]):
+            valid = float((mask > 0.5).sum())
+            rows.append([valid, valid * float(range_miss(stage.hypotheses.cpu(), gt[None], mask[None]))])
+        misses = torch.tensor(rows, dtype=torch.float64)
     final = stages[-1]
     return final.depth[0].float().cpu(), final.confidence[0].float().cpu(), misses
 
@@ -195,8 +199,7 @@ def held_out(data: Path, methods: dict, device: torch.device) -> dict:
             timing[name] = timing.get(name, 0.0) + time.perf_counter() - started
             depth, confidence = _depth_and_confidence(result)
             if isinstance(result, tuple) and len(result) > 2 and result[2] is not None:
-                pixels, share = result[2].unbind(1)
-                misses[name] = misses.get(name, 0) + torch.stack([pixels, pixels * share], 1)
+                misses[name] = misses.get(name, 0) + result[2]
             metrics = depth_error_metrics(depth, gt, mask)
             _accumulate(totals, name, metrics)
             per_view[-1][name] = metrics
