@@ -71,6 +71,10 @@ def _parse() -> argparse.Namespace:
     parser.add_argument("--worst", type=int, default=0,
                         help="also list the N held-out views of the largest mean relative error of --weights, "
                              "with every method's figures on them")
+    parser.add_argument("--hypotheses", action="append", default=[],
+                        help="depth hypotheses to run every network with, NDEPTHS/RATIOS (e.g. 8,8,4,4/0.5,0.5,0.5,0.5) "
+                             "or card (each checkpoint's recommendation, else the authors'); repeat to compare "
+                             "(default: card)")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--device", default="cpu")
     return parser.parse_args()
@@ -92,6 +96,7 @@ from etmvs_cli.training.datasets import MVSNetLayout, MVSTrainingDataset, Sample
 from etmvs_cli.training.metrics import range_miss  # noqa: E402
 from etmvs_cli.training.synth import SynthOptions, generate  # noqa: E402
 from etmvs_cli.weights import default_weights  # noqa: E402
+from etmvs_cli.weights.record import Hypotheses, recommended_hypotheses  # noqa: E402
 
 PLANES, WINDOW = 192, 7
 
@@ -285,6 +290,21 @@ def fused_share(scene, view_sets: dict, maps: dict, confidences: dict, agrees: d
             "conf": options.confidence_threshold(), "points": int(cloud.num_points)}
 
 
+def hypotheses_of(checkpoint: Path, specs: list[str]) -> list[Hypotheses]:
+    """The distinct hypotheses ``checkpoint`` is run with: each of ``specs`` ("card" or
+    "NDEPTHS/RATIOS"), in order."""
+    chosen: list[Hypotheses] = []
+    for spec in specs or ["card"]:
+        if spec == "card":
+            hypotheses = recommended_hypotheses(checkpoint)
+        else:
+            ndepths, ratios = spec.split("/")
+            hypotheses = Hypotheses(tuple(int(v) for v in ndepths.split(",")), tuple(float(v) for v in ratios.split(",")))
+        if hypotheses not in chosen:
+            chosen.append(hypotheses)
+    return chosen
+
+
 def main() -> int:
     torch.set_num_threads(ARGS.threads)
     device = resolve_device(ARGS.device)
@@ -292,15 +312,17 @@ def main() -> int:
     if weights is None:
         print("no --weights given and no bundled checkpoint", file=sys.stderr)
         return 2
-    trained = load_checkpoint(weights).to(device).eval()
     torch.manual_seed(0)
     untrained = ETMVSNet().to(device).eval()
-    methods = {"trained": lambda s: network_depth(trained, s, device)}
-    checkpoints = {"trained": Path(weights)}
-    for other in ARGS.compare:
-        model = load_checkpoint(other).to(device).eval()
-        methods[other.stem] = lambda s, model=model: network_depth(model, s, device)
-        checkpoints[other.stem] = other
+    methods, checkpoints, networks = {}, {}, {}
+    for base, checkpoint in [("trained", Path(weights)), *((other.stem, other) for other in ARGS.compare)]:
+        variants = hypotheses_of(checkpoint, ARGS.hypotheses)
+        for hypotheses in variants:
+            name = base if len(variants) == 1 else f"{base} {','.join(map(str, hypotheses.ndepths))}"
+            model = ETMVSNet(ndepths=hypotheses.ndepths, depth_ratios=hypotheses.depth_ratios)
+            model = load_checkpoint(checkpoint, model=model).to(device).eval()
+            methods[name] = lambda s, model=model: network_depth(model, s, device)
+            checkpoints[name], networks[name] = checkpoint, model
     methods |= {
         "untrained": lambda s: network_depth(untrained, s, device),
         "plane sweep": lambda s: plane_sweep_zncc(s["images"], s["proj_matrices"][3], float(s["depth_min"]),
@@ -310,6 +332,9 @@ def main() -> int:
         del methods[name]
     height, width = (int(v) for v in ARGS.size.lower().split("x"))
     print(f"weights: {weights}" + "".join(f"; compared with {p}" for p in ARGS.compare))
+    print("hypotheses per stage / refined half-widths: " + "; ".join(
+        f"{name} {','.join(map(str, net.ndepths))} / {','.join(f'{r:g}' for r in net.depth_ratios)}"
+        for name, net in networks.items()))
     with tempfile.TemporaryDirectory() as tmp:
         data = ARGS.data
         if data is None:
@@ -324,18 +349,18 @@ def main() -> int:
         result = held_out(data, methods, device)
     base = result["methods"].get("plane sweep")
     print(f"\nheld-out synthetic views: {result['views']} ({ARGS.views} views each)")
-    print(f"{'method':<16} {'within 1%':>10} {'within 2%':>10} {'mean rel err':>13} {'s/view':>8}"
+    print(f"{'method':<24} {'within 1%':>10} {'within 2%':>10} {'mean rel err':>13} {'s/view':>8}"
           + (f"   {'x sweep (1%)':>12} {'x sweep (rel err)':>17}" if base else ""))
     for name, m in result["methods"].items():
         ratios = (f"   {m['within_1pct'] / base['within_1pct']:>12.2f} {m['rel_error'] / base['rel_error']:>17.2f}"
                   if base else "")
-        print(f"{name:<16} {m['within_1pct']:>10.4f} {m['within_2pct']:>10.4f} {m['rel_error']:>13.4f} "
+        print(f"{name:<24} {m['within_1pct']:>10.4f} {m['within_2pct']:>10.4f} {m['rel_error']:>13.4f} "
               f"{m['seconds_per_view']:>8.2f}" + ratios)
     if ARGS.worst:
         names = list(result["methods"])
-        worst = sorted((v for v in result["per_view"] if "trained" in v),
-                       key=lambda v: -v["trained"]["rel_error"])[: ARGS.worst]
-        print(f"\nthe {len(worst)} views of the largest mean relative error of trained: within 1% / mean rel err")
+        first = names[0]
+        worst = sorted((v for v in result["per_view"] if first in v), key=lambda v: -v[first]["rel_error"])[: ARGS.worst]
+        print(f"\nthe {len(worst)} views of the largest mean relative error of {first}: within 1% / mean rel err")
         print(f"{'view':<24}" + "".join(f" {name[:20]:>21}" for name in names))
         for v in worst:
             print(f"{v['view']:<24}" + "".join(
@@ -343,9 +368,9 @@ def main() -> int:
     if result["range_misses"]:
         print("\nshare of valid pixels whose true depth lies outside each stage's search range (the next stage "
               "searches only around this one's depth)")
-        print(f"{'method':<16}" + "".join(f" {f'stage {s + 1}':>8}" for s in range(4)))
+        print(f"{'method':<24}" + "".join(f" {f'stage {s + 1}':>8}" for s in range(4)))
         for name, shares in result["range_misses"].items():
-            print(f"{name:<16}" + "".join(f" {share:>8.4f}" for share in shares))
+            print(f"{name:<24}" + "".join(f" {share:>8.4f}" for share in shares))
     for name, table in result["calibration"].items():
         threshold = choose_threshold(table)
         kept, right = table.kept_above(threshold)
@@ -363,15 +388,15 @@ def main() -> int:
             share, fused = agreement(ARGS.real, method, max_h, max_w, ARGS.views,
                                      checkpoints.get(name) if ARGS.fuse else None, (None, *ARGS.fuse_conf))
             shares[name] = share
-            print(f"{name:<16} {share:>8.4f}   ({time.perf_counter() - started:.0f} s)")
+            print(f"{name:<24} {share:>8.4f}   ({time.perf_counter() - started:.0f} s)")
             for entry, conf in zip(fused, (None, *ARGS.fuse_conf)):
                 how = "etmvs fuse defaults" if conf is None else "--conf given"
-                print(f"{'':<16} {how}: conf > {entry['conf']:g} keeps {entry['kept']:.4f} of the pixels "
+                print(f"{'':<24} {how}: conf > {entry['conf']:g} keeps {entry['kept']:.4f} of the pixels "
                       f"({entry['points']} points), {entry['kept_agreement']:.4f} of them agreeing")
         if "plane sweep" in shares:
             for name, share in shares.items():
                 if name != "plane sweep":
-                    print(f"{name:<16} agreement x{share / max(shares['plane sweep'], 1e-9):.2f} the plane sweep")
+                    print(f"{name:<24} agreement x{share / max(shares['plane sweep'], 1e-9):.2f} the plane sweep")
     return 0
 
 

@@ -391,13 +391,23 @@ def test_an_init_checkpoint_that_does_not_fit_is_refused(synth_mvsnet, tmp_path)
 
 @pytest.mark.parametrize("args, named", [(["--dataset", "dtu"], "Cameras/pair.txt"),
                                          (["--crop", "zoomed"], "zoomed"),
-                                         (["--views", "1"], "views")])
+                                         (["--views", "1"], "views"),
+                                         (["--ndepths", "16,8"], "--ndepths")])
 def test_train_command_refuses_bad_settings_before_writing_a_run(synth_mvsnet, tmp_path, args, named):
     run = tmp_path / "r"
     result = CliRunner().invoke(app, ["train", str(synth_mvsnet), *args, "--out", str(run), "--device", "cpu"])
     assert result.exit_code == 1
     assert named in result.output and "Traceback" not in result.output
     assert not run.exists()
+
+
+def test_training_runs_the_hypotheses_it_is_given(synth_mvsnet, tmp_path):
+    authors = train(_config(synth_mvsnet, tmp_path / "authors", max_steps=1))
+    more = train(_config(synth_mvsnet, tmp_path / "more", max_steps=1, ndepths=(16, 8, 4, 4)))
+    recorded = json.loads((tmp_path / "more" / "config.json").read_text())
+    assert recorded["ndepths"] == [16, 8, 4, 4]
+    assert TrainConfig.from_json(recorded).ndepths == (16, 8, 4, 4)  # what --resume trains with
+    assert math.isfinite(more.first_loss) and more.first_loss != pytest.approx(authors.first_loss)
 
 
 @pytest.mark.slow

@@ -44,7 +44,8 @@ from etmvs_cli.training.synth.photos import SCIKIT_IMAGE_PHOTOS, find_photos, ph
 from etmvs_cli.training.synth.textures import TextureStyle, draw_texture, make_texture
 from etmvs_cli.training.trainer import TrainConfig, train
 from etmvs_cli.weights import default_weights
-from etmvs_cli.weights.record import WEIGHTS_RECORD, workspace_fusion_conf, write_weights_record
+from etmvs_cli.io.mvsnet import read_pfm
+from etmvs_cli.weights.record import WEIGHTS_RECORD, checkpoint_hypotheses, workspace_fusion_conf, write_weights_record
 
 
 # --- photographic textures ---------------------------------------------------------------------
@@ -136,6 +137,47 @@ def test_fusion_takes_the_threshold_the_weights_recommend(fixtures_dir, tmp_path
     assert workspace_fusion_conf(workspace) is None  # weights without a card keep the DTU preset
 
 
+# --- the hypotheses a card recommends ------------------------------------------------------------
+def _dino_weights_with_card(fixtures_dir, path: Path, card: dict | None) -> Path:
+    """The authors' dino test weights, saved with ``card`` (None: the authors' format alone)."""
+    model = load_checkpoint(fixtures_dir / "model_dino_trained" / "model.ckpt")
+    save_checkpoint(path, model, **({"etmvs": card} if card is not None else {}))
+    return path
+
+
+def test_depth_runs_the_hypotheses_the_weights_card_recommends(fixtures_dir, tmp_path):
+    recommends = _dino_weights_with_card(fixtures_dir, tmp_path / "ours.ckpt", {
+        "name": "ours", "hypotheses": {"ndepths": [16, 8, 4, 4], "depth_ratios": [0.5, 0.5, 0.5, 0.5]}})
+    authors = _dino_weights_with_card(fixtures_dir, tmp_path / "authors.ckpt", None)
+    scene = fixtures_dir / "scene_dino"
+
+    def depth_of(weights: Path, name: str, *extra: str) -> tuple[np.ndarray, dict]:
+        out = tmp_path / name
+        result = run_cli("depth", scene, "--out", out, "--weights", weights, "--num-views", "3",
+                         "--max-width", "160", "--max-height", "128", "--views", "0", *extra)
+        assert result.exit_code == 0, result.output
+        return read_pfm(out / "depth_est" / "00000000.pfm"), json.loads((out / WEIGHTS_RECORD).read_text())
+
+    card_depth, card_record = depth_of(recommends, "card")
+    authors_depth, authors_record = depth_of(authors, "authors")
+    given_depth, given_record = depth_of(recommends, "given", "--ndepths", "8,8,4,4")
+    assert card_record["hypotheses"] == {"ndepths": [16, 8, 4, 4], "depth_ratios": [0.5, 0.5, 0.5, 0.5]}
+    assert authors_record["hypotheses"] == given_record["hypotheses"] == {
+        "ndepths": [8, 8, 4, 4], "depth_ratios": [0.5, 0.5, 0.5, 0.5]}
+    np.testing.assert_array_equal(given_depth, authors_depth)  # --ndepths wins over the card
+    assert not np.array_equal(card_depth, authors_depth)
+
+
+@pytest.mark.parametrize("entry", [{"ndepths": [16, 8]}, {"ndepths": [16, 8, 4, 4], "depth_ratios": [0.5, 0.5, 0.5, 0]},
+                                   "16,8,4,4"])
+def test_depth_refuses_a_card_with_malformed_hypotheses(fixtures_dir, tmp_path, entry):
+    weights = _dino_weights_with_card(fixtures_dir, tmp_path / "odd.ckpt", {"name": "odd", "hypotheses": entry})
+    result = run_cli("depth", fixtures_dir / "scene_dino", "--out", tmp_path / "out", "--weights", weights,
+                     "--views", "0")
+    assert_one_line_error(result, "odd.ckpt", "hypotheses")
+    assert not (tmp_path / "out" / "depth_est").exists()
+
+
 # --- self-supervised losses on real photos -----------------------------------------------------
 @pytest.fixture(scope="module")
 def rendered_views(tmp_path_factory):
@@ -213,7 +255,8 @@ def test_paired_views_give_gradients_through_the_expected_depth(fixtures_dir, tm
 @pytest.mark.slow
 def test_self_supervised_training_and_adapting_on_real_photos(fixtures_dir, tmp_path):
     scene = _small_posed_scene(fixtures_dir, tmp_path / "scene")
-    init = _checkpoint(tmp_path / "init.ckpt", {"name": "test weights", "fusion_conf": 0.3})
+    hypotheses = {"ndepths": [12, 8, 4, 4], "depth_ratios": [0.5, 0.5, 0.5, 0.5]}
+    init = _checkpoint(tmp_path / "init.ckpt", {"name": "test weights", "fusion_conf": 0.3, "hypotheses": hypotheses})
     result = train(TrainConfig(data=None, self_supervised=(str(scene),), out=str(tmp_path / "run"), init=str(init),
                                views=3, height=64, width=64, batch_size=1, warmup_steps=0, workers=0,
                                device="cpu", log_every=1, max_steps=2))
@@ -236,6 +279,7 @@ def test_self_supervised_training_and_adapting_on_real_photos(fixtures_dir, tmp_
     assert all(w["loss"] > w["loss_stage1"] > 0 for w in windows if w["kind"] == "train")
     weights = json.loads((out / WEIGHTS_RECORD).read_text())
     assert weights["weights"] == str(out / "adapted.ckpt") and weights["fusion_conf"] == 0.3
+    assert weights["hypotheses"] == hypotheses  # the adapted copy keeps its card's recommendations
     stamp = (out / "adapted.ckpt").stat().st_mtime_ns
     run_depth(scene, out, DepthOptions(**{**options.__dict__, "views": [1]}))
     assert (out / "adapted.ckpt").stat().st_mtime_ns == stamp  # reused, not adapted again
@@ -271,6 +315,7 @@ def test_the_bundled_weights_load_in_the_authors_format_with_their_card():
     card = content["etmvs"]
     assert card["name"] == path.stem
     assert 0.0 < card["fusion_conf"] < 1.0
+    assert checkpoint_hypotheses(card, path) is not None
     assert len(card["calibration"]["bins"]) == len(card["calibration"]["within_1pct"]) == 10
     model = load_checkpoint(path)
     assert sum(p.numel() for p in model.parameters()) == 1_091_516

@@ -31,7 +31,7 @@ from etmvs_cli.preview import depth_preview, write_image
 from etmvs_cli.run import ClusterOptions, ViewJob, map_views
 from etmvs_cli.scene import Scene, ViewSet
 from etmvs_cli.weights import default_weights
-from etmvs_cli.weights.record import write_weights_record
+from etmvs_cli.weights.record import Hypotheses, checkpoint_hypotheses, read_card, write_weights_record
 
 NUM_PLANES = 192
 #: final: the last stage's probability (DTU); product: the product of the four stages'
@@ -50,8 +50,9 @@ class DepthOptions:
     views: list[int] | None = None
     device: str = "auto"
     interval_scale: float = 1.06
-    ndepths: tuple[int, ...] = (8, 8, 4, 4)
-    depth_ratios: tuple[float, ...] = (0.5, 0.5, 0.5, 0.5)
+    #: None: what the weights' card recommends, else the authors' (:func:`resolve_hypotheses`)
+    ndepths: tuple[int, ...] | None = None
+    depth_ratios: tuple[float, ...] | None = None
     overwrite: bool = False
     adapt_minutes: float = 0.0
     confidence: str = "final"
@@ -65,9 +66,9 @@ class DepthOptions:
             raise InputError("--max-width and --max-height must be at least 64")
         if self.interval_scale <= 0:
             raise InputError(f"--interval-scale must be positive, got {self.interval_scale}")
-        if len(self.ndepths) != 4 or min(self.ndepths) < 2:
-            raise InputError(f"--ndepths needs 4 values of at least 2, got {list(self.ndepths)}")
-        if len(self.depth_ratios) != 4 or min(self.depth_ratios) <= 0:
+        if self.ndepths is not None and (len(self.ndepths) != 4 or min(self.ndepths) < 3):
+            raise InputError(f"--ndepths needs 4 values of at least 3, got {list(self.ndepths)}")
+        if self.depth_ratios is not None and (len(self.depth_ratios) != 4 or min(self.depth_ratios) <= 0):
             raise InputError(f"--depth-ratios needs 4 positive values, got {list(self.depth_ratios)}")
         if self.adapt_minutes < 0:
             raise InputError(f"--adapt must be a number of minutes, 0 or more, got {self.adapt_minutes}")
@@ -90,6 +91,14 @@ def resolve_weights(weights: Path | None) -> Path:
     return bundled
 
 
+def resolve_hypotheses(options: DepthOptions, weights: Path) -> Hypotheses:
+    """The hypotheses a run uses: each of ``options.ndepths`` / ``options.depth_ratios`` given,
+    else what the card of ``weights`` recommends, else the authors' DTU setting."""
+    recommended = checkpoint_hypotheses(read_card(weights), weights) or Hypotheses()
+    return Hypotheses(tuple(options.ndepths or recommended.ndepths),
+                      tuple(options.depth_ratios or recommended.depth_ratios))
+
+
 def output_paths(out_dir: Path, view: int) -> dict[str, Path]:
     """Where the outputs of ``view`` go."""
     return {
@@ -106,12 +115,15 @@ def view_is_done(out_dir: Path, view: int) -> bool:
 
 
 def load_model(options: DepthOptions, device: torch.device) -> torch.nn.Module:
-    """The network with the chosen weights on ``device``, prepared for inference (batch norm folded)."""
+    """The network with the chosen weights and hypotheses (:func:`resolve_hypotheses`) on
+    ``device``, prepared for inference (batch norm folded)."""
     from etmvs_cli.model import ETMVSNet, load_checkpoint
     from etmvs_cli.model.inference import prepare_for_inference
 
-    model = ETMVSNet(ndepths=tuple(options.ndepths), depth_ratios=tuple(options.depth_ratios))
-    model = load_checkpoint(resolve_weights(options.weights), model=model)
+    weights = resolve_weights(options.weights)
+    hypotheses = resolve_hypotheses(options, weights)
+    model = ETMVSNet(ndepths=hypotheses.ndepths, depth_ratios=hypotheses.depth_ratios)
+    model = load_checkpoint(weights, model=model)
     return prepare_for_inference(model).to(device)
 
 
@@ -204,11 +216,14 @@ def _run_depth_locked(
         adapted = adapt_to_scene(scene.root, resolve_weights(options.weights), out_dir, options.adapt_minutes,
                                  options.device, overwrite=options.overwrite)
         options = replace(options, weights=adapted.weights)
+    weights = resolve_weights(options.weights)
+    hypotheses = resolve_hypotheses(options, weights)
+    options = replace(options, ndepths=hypotheses.ndepths, depth_ratios=hypotheses.depth_ratios)
     out_dir.mkdir(parents=True, exist_ok=True)
     with atomic_path(out_dir / "pair.txt") as tmp:
         shutil.copyfile(scene.root / "pair.txt", tmp)
     if todo:
-        write_weights_record(out_dir, resolve_weights(options.weights))
+        write_weights_record(out_dir, weights, hypotheses)
     if on_start is not None:
         on_start(len(views))
     for view in views:

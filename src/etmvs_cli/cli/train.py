@@ -11,7 +11,15 @@ from pathlib import Path
 import typer
 
 from etmvs_cli.cli.app import app
-from etmvs_cli.cli.common import console, fail, parse_float_list, parse_size, progress_bar, reports_errors
+from etmvs_cli.cli.common import (
+    console,
+    fail,
+    parse_float_list,
+    parse_int_list,
+    parse_size,
+    progress_bar,
+    reports_errors,
+)
 
 
 def _raise_interrupt(signum, frame) -> None:
@@ -82,6 +90,12 @@ def train_command(
              "each step adds one pair of its views to the supervised loss; without DATA, it is all the training."),
     self_supervised_weight: float = typer.Option(1.0, "--self-supervised-weight",
                                                  help="Weight of the self-supervised loss against the supervised one."),
+    ndepths: str = typer.Option("8,8,4,4", "--ndepths",
+                                help="Depth hypotheses per cascade stage, coarsest first, to train and validate with "
+                                     "(the authors' training setting by default)."),
+    depth_ratios: str = typer.Option("0.5,0.5,0.5,0.5", "--depth-ratios",
+                                     help="Half-width of each refined search range in hypothesis intervals of the "
+                                          "stage before it, as etmvs depth --depth-ratios."),
 ) -> None:
     """Train ET-MVSNet on depth ground truth: cross entropy on every stage, Adam with warm-up and step decay."""
     from etmvs_cli.training.trainer import TrainConfig, TrainProgress, resume, train
@@ -117,7 +131,9 @@ def train_command(
                 workers=TrainConfig.workers if workers is None else workers, seed=seed,
                 log_every=log_every, val_every=val_every, val_batches=val_batches,
                 self_supervised=tuple(str(p) for p in self_supervised),
-                self_supervised_weight=self_supervised_weight)
+                self_supervised_weight=self_supervised_weight,
+                ndepths=tuple(parse_int_list(ndepths, "--ndepths") or ()),
+                depth_ratios=tuple(parse_float_list(depth_ratios, "--depth-ratios")))
             result = train(config, on_progress)
     if not result.main_process:
         return

@@ -75,6 +75,12 @@ def compute_epipolar_labels(proj_stage1: Tensor, height: int, width: int) -> lis
     return labels
 
 
+#: The authors' DTU test-time hypotheses per stage and refined half-widths (their ``--ndepths``
+#: and ``--depth_inter_r``), what weights whose card recommends none are run with.
+AUTHORS_NDEPTHS = (8, 8, 4, 4)
+AUTHORS_DEPTH_RATIOS = (0.5, 0.5, 0.5, 0.5)
+
+
 class ETMVSNet(nn.Module):
     """ET-MVSNet with the authors' test-time configuration.
 
@@ -89,7 +95,7 @@ class ETMVSNet(nn.Module):
         groups: correlation groups per stage (the regularisers' input channels).
     """
 
-    def __init__(self, ndepths: Sequence[int] = (8, 8, 4, 4), depth_ratios: Sequence[float] = (0.5, 0.5, 0.5, 0.5),
+    def __init__(self, ndepths: Sequence[int] = AUTHORS_NDEPTHS, depth_ratios: Sequence[float] = AUTHORS_DEPTH_RATIOS,
                  use_epipolar_transformer: bool = True, groups: Sequence[int] = (8, 8, 4, 4)):
         super().__init__()
         if len(ndepths) != NUM_STAGES or len(depth_ratios) != NUM_STAGES or len(groups) != NUM_STAGES:

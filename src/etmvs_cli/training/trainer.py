@@ -40,6 +40,7 @@ from etmvs_cli.device import resolve_device
 from etmvs_cli.errors import CheckpointError, InputError, TrainingError
 from etmvs_cli.io.atomic import write_text_atomic
 from etmvs_cli.model import ETMVSNet, load_checkpoint, save_checkpoint
+from etmvs_cli.model.etmvsnet import AUTHORS_DEPTH_RATIOS, AUTHORS_NDEPTHS, NUM_STAGES
 from etmvs_cli.training.datasets import MVSTrainingDataset, SampleOptions, open_layout
 from etmvs_cli.training.loss import cascade_loss
 from etmvs_cli.training.metrics import depth_metrics, stage_range_misses
@@ -68,7 +69,8 @@ class TrainConfig:
     posed scenes without depth (MVSNet layout) trained on with the losses of
     :mod:`etmvs_cli.training.self_supervised`, weighted by ``self_supervised_weight``: with
     ``data`` each step adds one pair of their views to the supervised batch's loss; with
-    ``data`` ``None`` they are the whole training set.
+    ``data`` ``None`` they are the whole training set. ``ndepths``, ``depth_ratios``: the
+    depth hypotheses per cascade stage the network is trained and validated with.
     """
 
     data: str | None
@@ -102,6 +104,8 @@ class TrainConfig:
     save_every_minutes: float = 10.0
     self_supervised: tuple[str, ...] = ()
     self_supervised_weight: float = 1.0
+    ndepths: tuple[int, ...] = AUTHORS_NDEPTHS
+    depth_ratios: tuple[float, ...] = AUTHORS_DEPTH_RATIOS
 
     def validate(self) -> None:
         if not self.data and not self.self_supervised:
@@ -112,6 +116,10 @@ class TrainConfig:
             raise InputError(f"--lr must be positive, got {self.lr}")
         if self.max_minutes is not None and self.max_minutes <= 0:
             raise InputError(f"--max-minutes must be positive, got {self.max_minutes}")
+        if len(self.ndepths) != NUM_STAGES or min(self.ndepths) < 3:
+            raise InputError(f"--ndepths needs {NUM_STAGES} values of at least 3, got {list(self.ndepths)}")
+        if len(self.depth_ratios) != NUM_STAGES or min(self.depth_ratios) <= 0:
+            raise InputError(f"--depth-ratios needs {NUM_STAGES} positive values, got {list(self.depth_ratios)}")
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -120,7 +128,7 @@ class TrainConfig:
     def from_json(cls, values: dict) -> TrainConfig:
         known = {f.name for f in fields(cls)}
         values = {k: v for k, v in values.items() if k in known}
-        for name in ("milestones", "self_supervised"):
+        for name in ("milestones", "self_supervised", "ndepths", "depth_ratios"):
             if name in values:
                 values[name] = tuple(values[name])
         return cls(**values)
@@ -294,7 +302,7 @@ class _Run:
         if self.steps_per_epoch < 1:
             raise InputError(f"the training set has {len(self.train_set)} samples, fewer than one batch of "
                              f"{config.batch_size} per process ({self.ctx.world} processes)")
-        self.model = ETMVSNet().to(self.device)
+        self.model = ETMVSNet(ndepths=config.ndepths, depth_ratios=config.depth_ratios).to(self.device)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=config.lr, betas=(0.9, 0.999))
         self.step, self.epoch, self.epoch_step, self.elapsed_before = 0, 0, 0, 0.0
         if resume:
