@@ -283,6 +283,7 @@ def _run_views(run: _Run) -> dict:
 def _run_depth(run: _Run) -> dict:
     from etmvs_cli.depth import DepthOptions, run_depth
     from etmvs_cli.training.adapt import read_adapt_record
+    from etmvs_cli.weights.record import read_weights_record
 
     opts = run.options.depth
     options = DepthOptions(weights=opts.weights, num_views=opts.num_views, max_width=opts.max_width,
@@ -304,6 +305,9 @@ def _run_depth(run: _Run) -> dict:
     if flat:
         run.summary["flat_views"] = {str(view): share for view, share in flat.items()}
         run.progress.note(f"depth: {describe_flat_views(flat)}")
+    used = read_weights_record(run.ws.depth_dir)
+    if used is not None:
+        run.summary["weights"] = {key: used.get(key) for key in ("name", "hypotheses", "fusion_conf")}
     adapted = read_adapt_record(run.ws.depth_dir) if opts.adapt_minutes > 0 else None
     if adapted is not None:
         run.summary["adapt"] = adapted | {"weights": run.ws.relative(Path(adapted["weights"]))}

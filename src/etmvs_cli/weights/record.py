@@ -92,13 +92,17 @@ def write_weights_record(out_dir: str | Path, checkpoint: str | Path, hypotheses
     return path
 
 
+def read_weights_record(workspace: str | Path) -> dict | None:
+    """A depth workspace's ``weights.json``, or ``None`` where it has none or an unreadable one."""
+    path = Path(workspace) / WEIGHTS_RECORD
+    try:
+        record = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return record if isinstance(record, dict) else None
+
+
 def workspace_fusion_conf(workspace: str | Path) -> float | None:
     """The fusion threshold recorded in a depth workspace's ``weights.json``, if any."""
-    path = Path(workspace) / WEIGHTS_RECORD
-    if not path.is_file():
-        return None
-    try:
-        value = json.loads(path.read_text()).get("fusion_conf")
-    except (OSError, ValueError, AttributeError):
-        return None
+    value = (read_weights_record(workspace) or {}).get("fusion_conf")
     return float(value) if isinstance(value, (int, float)) else None
