@@ -216,9 +216,10 @@ def _run_depth_locked(
         adapted = adapt_to_scene(scene.root, resolve_weights(options.weights), out_dir, options.adapt_minutes,
                                  options.device, overwrite=options.overwrite)
         options = replace(options, weights=adapted.weights)
-    weights = resolve_weights(options.weights)
-    hypotheses = resolve_hypotheses(options, weights)
-    options = replace(options, ndepths=hypotheses.ndepths, depth_ratios=hypotheses.depth_ratios)
+    if todo:  # every worker gets the same, resolved hypotheses
+        weights = resolve_weights(options.weights)
+        hypotheses = resolve_hypotheses(options, weights)
+        options = replace(options, ndepths=hypotheses.ndepths, depth_ratios=hypotheses.depth_ratios)
     out_dir.mkdir(parents=True, exist_ok=True)
     with atomic_path(out_dir / "pair.txt") as tmp:
         shutil.copyfile(scene.root / "pair.txt", tmp)
