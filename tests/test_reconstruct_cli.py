@@ -89,6 +89,13 @@ def test_missing_weights_fail_before_any_work(tmp_path):
     assert not (tmp_path / "ws" / "sfm").exists()
 
 
+def test_bad_hypotheses_fail_before_any_work(tmp_path, weights):
+    photos = noise_photos(tmp_path / "photos", 3)
+    result = run_cli("reconstruct", photos, "--workspace", tmp_path / "ws", "--weights", weights, "--ndepths", "16,8,4")
+    assert_one_line_error(result, "--ndepths")
+    assert not (tmp_path / "ws" / "sfm").exists()
+
+
 @pytest.mark.slow
 def test_photos_that_do_not_overlap(tmp_path):
     photos = noise_photos(tmp_path / "photos", 4)
@@ -222,3 +229,11 @@ def test_reconstruct_the_example_end_to_end(sfm_workspace, weights, tmp_path):
     assert [p.stat().st_mtime_ns for p in first_maps] == first_times
     assert (workspace / "fused.ply").stat().st_mtime_ns != cloud_time
     assert read_summary(workspace)["points"] > summary["points"]
+
+    noted = run_cli(*args, "--ndepths", "16,8,4,4")  # other hypotheses: noted, applied with --from depth
+    assert noted.exit_code == 0 and "ndepths" in noted.output, noted.output
+    assert [p.stat().st_mtime_ns for p in first_maps] == first_times
+    applied = run_cli(*args, "--ndepths", "16,8,4,4", "--from", "depth")
+    assert applied.exit_code == 0, applied.output
+    assert [p.stat().st_mtime_ns for p in first_maps] != first_times
+    assert read_summary(workspace)["weights"]["hypotheses"]["ndepths"] == [16, 8, 4, 4]

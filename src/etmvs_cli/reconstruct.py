@@ -53,12 +53,18 @@ class DepthStageOptions:
     max_width: int = 1152
     max_height: int = 864
     adapt_minutes: float = 0.0
+    #: None: the weights' card decides (:func:`etmvs_cli.depth.resolve_hypotheses`)
+    ndepths: tuple[int, ...] | None = None
+    depth_ratios: tuple[float, ...] | None = None
     cluster: ClusterOptions = field(default_factory=ClusterOptions)
 
     def settings(self) -> dict:
         weights = None if self.weights is None else str(Path(self.weights).resolve())
+        given = {name: list(value) for name, value in (("ndepths", self.ndepths), ("depth_ratios", self.depth_ratios))
+                 if value is not None}
         return {"weights": weights, "num_views": self.num_views, "max_width": self.max_width,
-                "max_height": self.max_height, **({"adapt_minutes": self.adapt_minutes} if self.adapt_minutes else {})}
+                "max_height": self.max_height, **({"adapt_minutes": self.adapt_minutes} if self.adapt_minutes else {}),
+                **given}
 
 
 @dataclass
@@ -288,7 +294,8 @@ def _run_depth(run: _Run) -> dict:
     opts = run.options.depth
     options = DepthOptions(weights=opts.weights, num_views=opts.num_views, max_width=opts.max_width,
                            max_height=opts.max_height, device=opts.device, overwrite=run.overwrite_depth,
-                           adapt_minutes=opts.adapt_minutes, cluster=opts.cluster)
+                           adapt_minutes=opts.adapt_minutes, ndepths=opts.ndepths, depth_ratios=opts.depth_ratios,
+                           cluster=opts.cluster)
     state = {"done": 0, "total": None}
 
     def on_start(total: int) -> None:
@@ -492,9 +499,12 @@ def _validate_before_running(run: _Run, stages: list[str], from_stage: str | Non
     depth_will_run = "depth" in stages and (redo_from <= STAGES.index("depth")
                                             or not stage_is_done(run.ws, run.summary, "depth"))
     if depth_will_run:
-        from etmvs_cli.depth import resolve_weights
+        from etmvs_cli.depth import DepthOptions, resolve_hypotheses, resolve_weights
 
-        resolve_weights(run.options.depth.weights)
+        depth = run.options.depth
+        options = DepthOptions(weights=depth.weights, ndepths=depth.ndepths, depth_ratios=depth.depth_ratios)
+        options.validate()
+        resolve_hypotheses(options, resolve_weights(depth.weights))  # a malformed card fails here, not after poses
     if "fusion" in stages:
         from etmvs_cli.fusion import FusionOptions
 

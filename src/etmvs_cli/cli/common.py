@@ -116,6 +116,29 @@ def parse_float_list(value: str, option: str) -> list[float]:
         fail(f"{option}: expected comma-separated numbers, got {value!r}")
 
 
+def parse_per_stage(given: str | None, parse, option: str) -> tuple | None:
+    """A per-stage option (``--ndepths``, ``--depth-ratios``) parsed by ``parse``; ``None`` when
+    it was not given, so that the weights' card decides."""
+    if given is None:
+        return None
+    values = parse(given, option)
+    if not values:
+        fail(f"{option}: no value given")
+    return tuple(values)
+
+
+#: ``etmvs depth`` and ``etmvs reconstruct``: the depth hypotheses, by default the weights' card's.
+NDEPTHS_OPT = typer.Option(
+    None, "--ndepths",
+    help="Depth hypotheses per cascade stage, coarsest first. Default: what the weights' card recommends "
+         "(the bundled weights: 16,8,4,4), else the authors' DTU setting 8,8,4,4.")
+DEPTH_RATIOS_OPT = typer.Option(
+    None, "--depth-ratios",
+    help="Half-width of each refined search range in hypothesis intervals of the stage before it; value i sets "
+         "stage i+2's range (the authors' indexing, so the last value is unused). Default: the weights' card, "
+         "else 0.5,0.5,0.5,0.5.")
+
+
 def progress_bar() -> Progress:
     """A rich progress bar on stderr with count, elapsed and remaining time."""
     return Progress(

@@ -8,7 +8,17 @@ import typer
 
 from etmvs_cli.cli.app import app
 from etmvs_cli.cli.cluster import CLUSTER_OPT, RAY_ACTORS_OPT, RAY_ADDRESS_OPT, RAY_CPUS_OPT, cluster_options
-from etmvs_cli.cli.common import console, fail, parse_float_list, parse_int_list, progress_bar, reports_errors
+from etmvs_cli.cli.common import (
+    DEPTH_RATIOS_OPT,
+    NDEPTHS_OPT,
+    console,
+    fail,
+    parse_float_list,
+    parse_int_list,
+    parse_per_stage,
+    progress_bar,
+    reports_errors,
+)
 
 
 @app.command()
@@ -23,8 +33,8 @@ def depth(
     views: str = typer.Option(None, "--views", help="Comma-separated reference view ids to process, e.g. 0,3,7. Default: every view of pair.txt."),
     device: str = typer.Option("auto", "--device", help="auto (CUDA when available), cpu or cuda."),
     interval_scale: float = typer.Option(1.06, "--interval-scale", help="Factor on the cam file's depth interval (the DTU preset uses 1.06)."),
-    ndepths: str = typer.Option(None, "--ndepths", help="Depth hypotheses per cascade stage, coarsest first. Default: what the weights' card recommends (the bundled weights: 16,8,4,4), else the authors' DTU setting 8,8,4,4."),
-    depth_ratios: str = typer.Option(None, "--depth-ratios", help="Half-width of each refined search range in hypothesis intervals of the stage before it; value i sets stage i+2's range (the authors' indexing, so the last value is unused). Default: the weights' card, else 0.5,0.5,0.5,0.5."),
+    ndepths: str = NDEPTHS_OPT,
+    depth_ratios: str = DEPTH_RATIOS_OPT,
     confidence: str = typer.Option("final", "--confidence", help="final: the last stage's probability (DTU); product: the product of the four stages' (the authors' Tanks and Temples scripts, Lighthouse excepted)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Recompute views whose outputs already exist (default: skip them, so an interrupted run resumes)."),
     adapt: float = typer.Option(0.0, "--adapt", help="First fine-tune a copy of the weights on this scene's own views for at most this many minutes (self-supervised: photometric, smoothness and multi-view consistency losses, with the depth loss on a few synthetic scenes textured with its photos so that the weights do not drift), kept as OUT/adapted.ckpt and reused on a rerun; 0: no adaptation."),
@@ -45,8 +55,8 @@ def depth(
         views=parse_int_list(views, "--views"),
         device=device,
         interval_scale=interval_scale,
-        ndepths=_per_stage(ndepths, parse_int_list, "--ndepths"),
-        depth_ratios=_per_stage(depth_ratios, parse_float_list, "--depth-ratios"),
+        ndepths=parse_per_stage(ndepths, parse_int_list, "--ndepths"),
+        depth_ratios=parse_per_stage(depth_ratios, parse_float_list, "--depth-ratios"),
         overwrite=overwrite,
         adapt_minutes=adapt,
         confidence=confidence,
@@ -74,13 +84,3 @@ def depth(
     flat = flat_views(out, options.views)
     if flat:
         console.print(f"[yellow]warning:[/] {describe_flat_views(flat)}")
-
-
-def _per_stage(given: str | None, parse, option: str) -> tuple | None:
-    """A per-stage option's values; ``None`` when it was not given (the weights' card decides)."""
-    if given is None:
-        return None
-    values = parse(given, option)
-    if not values:
-        fail(f"{option}: no value given")
-    return tuple(values)

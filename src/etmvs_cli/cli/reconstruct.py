@@ -8,7 +8,17 @@ import typer
 
 from etmvs_cli.cli.app import app
 from etmvs_cli.cli.cluster import CLUSTER_OPT, RAY_ACTORS_OPT, RAY_ADDRESS_OPT, RAY_CPUS_OPT, cluster_options
-from etmvs_cli.cli.common import console, fail, parse_float_list, progress_bar, reports_errors
+from etmvs_cli.cli.common import (
+    DEPTH_RATIOS_OPT,
+    NDEPTHS_OPT,
+    console,
+    fail,
+    parse_float_list,
+    parse_int_list,
+    parse_per_stage,
+    progress_bar,
+    reports_errors,
+)
 from etmvs_cli.reconstruct import STAGES, Progress
 
 
@@ -135,6 +145,8 @@ def reconstruct(
     max_width: int = typer.Option(1152, "--max-width", help="Largest network input width for the depth stage."),
     max_height: int = typer.Option(864, "--max-height", help="Largest network input height for the depth stage."),
     num_views: int = typer.Option(5, "--num-views", "-n", help="Views per depth estimate: the reference and its best N-1 sources."),
+    ndepths: str = NDEPTHS_OPT,
+    depth_ratios: str = DEPTH_RATIOS_OPT,
     conf: float = typer.Option(None, "--conf", help="Fusion confidence threshold (default: the one the weights' card recommends, from their calibration; 0.55, the DTU preset, for weights without one)."),
     adapt: float = typer.Option(0.0, "--adapt", help="Before the depth maps, fine-tune a copy of the weights on the scene's own views for at most this many minutes (self-supervised, held by the depth loss on a few synthetic scenes textured with its photos); the copy is kept as WS/depth/adapted.ckpt and reported in summary.json. 0: no adaptation."),
     mesh: bool = typer.Option(True, "--mesh/--no-mesh", help="Mesh the fused cloud (Poisson) as the last stage."),
@@ -178,7 +190,10 @@ def reconstruct(
                         verbose, mapper=mapper, neighbours=neighbours, guided=guided),
         scene=scene_options(num_sources, depth_range, bbox),
         depth=DepthStageOptions(weights=weights, device=device, num_views=num_views, max_width=max_width,
-                                max_height=max_height, adapt_minutes=adapt, cluster=on_cluster),
+                                max_height=max_height, adapt_minutes=adapt,
+                                ndepths=parse_per_stage(ndepths, parse_int_list, "--ndepths"),
+                                depth_ratios=parse_per_stage(depth_ratios, parse_float_list, "--depth-ratios"),
+                                cluster=on_cluster),
         fusion=FusionStageOptions(conf=conf, device=device, cluster=on_cluster),
         mesh=MeshStageOptions(enabled=mesh, depth=mesh_depth),
     )
