@@ -31,7 +31,12 @@ from etmvs_cli.preview import depth_preview, write_image
 from etmvs_cli.run import ClusterOptions, ViewJob, map_views
 from etmvs_cli.scene import Scene, ViewSet
 from etmvs_cli.weights import default_weights
-from etmvs_cli.weights.record import Hypotheses, checkpoint_hypotheses, read_card, write_weights_record
+from etmvs_cli.weights.record import (
+    Hypotheses,
+    hypotheses_problem,
+    recommended_hypotheses,
+    write_weights_record,
+)
 
 NUM_PLANES = 192
 #: final: the last stage's probability (DTU); product: the product of the four stages'
@@ -66,10 +71,9 @@ class DepthOptions:
             raise InputError("--max-width and --max-height must be at least 64")
         if self.interval_scale <= 0:
             raise InputError(f"--interval-scale must be positive, got {self.interval_scale}")
-        if self.ndepths is not None and (len(self.ndepths) != 4 or min(self.ndepths) < 3):
-            raise InputError(f"--ndepths needs 4 values of at least 3, got {list(self.ndepths)}")
-        if self.depth_ratios is not None and (len(self.depth_ratios) != 4 or min(self.depth_ratios) <= 0):
-            raise InputError(f"--depth-ratios needs 4 positive values, got {list(self.depth_ratios)}")
+        problem = hypotheses_problem(self.ndepths, self.depth_ratios)
+        if problem:
+            raise InputError(problem)
         if self.adapt_minutes < 0:
             raise InputError(f"--adapt must be a number of minutes, 0 or more, got {self.adapt_minutes}")
         if self.confidence not in CONFIDENCES:
@@ -94,7 +98,9 @@ def resolve_weights(weights: Path | None) -> Path:
 def resolve_hypotheses(options: DepthOptions, weights: Path) -> Hypotheses:
     """The hypotheses a run uses: each of ``options.ndepths`` / ``options.depth_ratios`` given,
     else what the card of ``weights`` recommends, else the authors' DTU setting."""
-    recommended = checkpoint_hypotheses(read_card(weights), weights) or Hypotheses()
+    if options.ndepths is not None and options.depth_ratios is not None:  # no need to open the checkpoint
+        return Hypotheses(tuple(options.ndepths), tuple(options.depth_ratios))
+    recommended = recommended_hypotheses(weights)
     return Hypotheses(tuple(options.ndepths or recommended.ndepths),
                       tuple(options.depth_ratios or recommended.depth_ratios))
 

@@ -40,7 +40,7 @@ from etmvs_cli.device import resolve_device
 from etmvs_cli.errors import CheckpointError, InputError, TrainingError
 from etmvs_cli.io.atomic import write_text_atomic
 from etmvs_cli.model import ETMVSNet, load_checkpoint, save_checkpoint
-from etmvs_cli.model.etmvsnet import AUTHORS_DEPTH_RATIOS, AUTHORS_NDEPTHS, NUM_STAGES
+from etmvs_cli.model.etmvsnet import AUTHORS_DEPTH_RATIOS, AUTHORS_NDEPTHS
 from etmvs_cli.training.datasets import MVSTrainingDataset, SampleOptions, open_layout
 from etmvs_cli.training.loss import cascade_loss
 from etmvs_cli.training.metrics import depth_metrics, stage_range_misses
@@ -48,6 +48,7 @@ from etmvs_cli.training.plot import plot_curves
 from etmvs_cli.training.sampler import EpochSampler
 from etmvs_cli.training.schedule import learning_rate
 from etmvs_cli.training.self_supervised import PairedViews, PosedLayout, join_pair_batch, self_supervised_loss
+from etmvs_cli.weights.record import hypotheses_problem
 
 CHECKPOINT_FORMAT = "etmvs-train-1"
 
@@ -116,10 +117,9 @@ class TrainConfig:
             raise InputError(f"--lr must be positive, got {self.lr}")
         if self.max_minutes is not None and self.max_minutes <= 0:
             raise InputError(f"--max-minutes must be positive, got {self.max_minutes}")
-        if len(self.ndepths) != NUM_STAGES or min(self.ndepths) < 3:
-            raise InputError(f"--ndepths needs {NUM_STAGES} values of at least 3, got {list(self.ndepths)}")
-        if len(self.depth_ratios) != NUM_STAGES or min(self.depth_ratios) <= 0:
-            raise InputError(f"--depth-ratios needs {NUM_STAGES} positive values, got {list(self.depth_ratios)}")
+        problem = hypotheses_problem(self.ndepths, self.depth_ratios)
+        if problem:
+            raise InputError(problem)
 
     def to_json(self) -> dict:
         return asdict(self)

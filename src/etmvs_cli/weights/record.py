@@ -46,6 +46,17 @@ class Hypotheses:
         return {"ndepths": list(self.ndepths), "depth_ratios": list(self.depth_ratios)}
 
 
+def hypotheses_problem(ndepths, depth_ratios, names: tuple[str, str] = ("--ndepths", "--depth-ratios")) -> str | None:
+    """What keeps per-stage ``ndepths`` / ``depth_ratios`` (either ``None``: not given, not
+    checked) from running: each needs :data:`NUM_STAGES` values, at least 3 hypotheses a stage
+    and positive ratios. ``names``: what the message calls the two. ``None`` when they fit."""
+    if ndepths is not None and (len(ndepths) != NUM_STAGES or min(ndepths) < 3):
+        return f"{names[0]} needs {NUM_STAGES} values of at least 3, got {list(ndepths)}"
+    if depth_ratios is not None and (len(depth_ratios) != NUM_STAGES or min(depth_ratios) <= 0):
+        return f"{names[1]} needs {NUM_STAGES} positive values, got {list(depth_ratios)}"
+    return None
+
+
 def checkpoint_hypotheses(card: dict | None, origin: str | Path = "checkpoint") -> Hypotheses | None:
     """The hypotheses a weights card recommends, or ``None`` when it names none;
     :class:`CheckpointError` naming ``origin`` when the entry is malformed."""
@@ -58,9 +69,9 @@ def checkpoint_hypotheses(card: dict | None, origin: str | Path = "checkpoint") 
     except (TypeError, KeyError, ValueError) as exc:
         raise CheckpointError(f"{origin}: the card's hypotheses are not {{ndepths: [...], depth_ratios: [...]}}: "
                               f"{entry!r}") from exc
-    if len(ndepths) != NUM_STAGES or len(ratios) != NUM_STAGES or min(ndepths) < 3 or min(ratios) <= 0:
-        raise CheckpointError(f"{origin}: the card's hypotheses need {NUM_STAGES} stages of at least 3 hypotheses "
-                              f"and positive ratios, got {entry!r}")
+    problem = hypotheses_problem(ndepths, ratios, names=("ndepths", "depth_ratios"))
+    if problem:
+        raise CheckpointError(f"{origin}: the card's hypotheses do not fit the network: {problem}")
     return Hypotheses(ndepths, ratios)
 
 
