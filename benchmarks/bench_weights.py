@@ -16,8 +16,8 @@ dino fixture), which has no ground-truth depth, each method's maps are also scor
 multi-view agreement: the share of pixels whose depth reprojects through at least two of the
 first four sources within 1 pixel and 1% depth (the fusion check). With ``--fuse`` the
 networks' depth and confidence maps of the real scene are also fused by ``etmvs fuse``'s
-defaults (the threshold the weights' card recommends, else the DTU preset): the share of pixels
-kept, and the agreement of the kept pixels.
+defaults (the threshold and dynamic-check levels the weights' card recommends, else the DTU
+preset): the share of pixels kept, and the agreement of the kept pixels.
 
 ``--texture-dir`` renders the held-out scenes with photographic textures (``etmvs synth
 --texture-dir``); every network's confidence is then also tabulated against its error on those
@@ -268,14 +268,14 @@ def fused_share(scene, view_sets: dict, maps: dict, confidences: dict, agrees: d
     pixels and how many of them agree."""
     from etmvs_cli.depth import write_view_outputs
     from etmvs_cli.fusion import FusionOptions, fuse_cloud
-    from etmvs_cli.weights.record import write_weights_record
+    from etmvs_cli.weights.record import weights_record, write_weights_record
 
     with tempfile.TemporaryDirectory() as tmp:
         workspace = Path(tmp)
         (workspace / "pair.txt").write_bytes((scene.root / "pair.txt").read_bytes())
         for ref, view_set in view_sets.items():
             write_view_outputs(workspace, view_set, maps[ref].numpy(), confidences[ref].numpy())
-        write_weights_record(workspace, checkpoint)
+        write_weights_record(workspace, weights_record(checkpoint))
         options = FusionOptions(normals="none", save_masks=True, device="cpu", conf=conf).for_workspace(workspace)
         cloud = fuse_cloud(workspace, options, mask_dir=workspace / "masks")
         import cv2
@@ -286,8 +286,9 @@ def fused_share(scene, view_sets: dict, maps: dict, confidences: dict, agrees: d
             kept += int(mask.sum())
             total += mask.numel()
             kept_agreeing += int((mask & agrees[ref]).sum())
+    levels = "the card's levels" if "rule" in options.from_weights else "DTU levels"
     return {"kept": kept / max(total, 1), "kept_agreement": kept_agreeing / max(kept, 1),
-            "conf": options.confidence_threshold(), "points": int(cloud.num_points)}
+            "conf": options.confidence_threshold(), "levels": levels, "points": int(cloud.num_points)}
 
 
 def hypotheses_of(checkpoint: Path, specs: list[str]) -> list[Hypotheses]:
@@ -391,7 +392,7 @@ def main() -> int:
             print(f"{name:<24} {share:>8.4f}   ({time.perf_counter() - started:.0f} s)")
             for entry, conf in zip(fused, (None, *ARGS.fuse_conf)):
                 how = "etmvs fuse defaults" if conf is None else "--conf given"
-                print(f"{'':<24} {how}: conf > {entry['conf']:g} keeps {entry['kept']:.4f} of the pixels "
+                print(f"{'':<24} {how}: conf > {entry['conf']:g}, {entry['levels']}, keeps {entry['kept']:.4f} of the pixels "
                       f"({entry['points']} points), {entry['kept_agreement']:.4f} of them agreeing")
         if "plane sweep" in shares:
             for name, share in shares.items():

@@ -207,7 +207,7 @@ def test_reconstruct_the_example_end_to_end(sfm_workspace, weights, tmp_path):
     summary = read_summary(workspace)
     assert summary["registered"] == summary["images"] == 8
     assert summary["stages"]["depth"]["details"]["views_written"] == 5
-    assert summary["weights"] == {"name": None, "fusion_conf": None,  # the authors' weights have no card
+    assert summary["weights"] == {"name": None, "fusion_conf": None, "fusion_rule": None,  # the authors' weights have no card
                                   "hypotheses": {"ndepths": [8, 8, 4, 4], "depth_ratios": [0.5, 0.5, 0.5, 0.5]}}
     assert set(summary["seconds"]) == {"poses", "views", "depth", "fusion", "mesh"}
     cloud = read_ply(workspace / summary["outputs"]["cloud"])

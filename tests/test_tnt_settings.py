@@ -28,8 +28,9 @@ def test_presets_hold_the_scripts_tables():
     assert set(PRESETS["tnt-advanced"]) == {"Auditorium", "Ballroom", "Courtroom", "Museum", "Palace", "Temple"}
     family = preset_settings("tnt-intermediate", "Family")
     assert family == {"method": "dynamic", "conf": 0.35, "first_level": 2, "pixel_step": 0.125,
-                      "relative_step": 1 / 1500, "keep_reference_above": None}
-    assert preset_settings("dtu") == {}
+                      "relative_step": 1 / 1500, "keep_reference_above": None, "follow_weights": False}
+    assert preset_settings("dtu") == {"follow_weights": False}  # the authors' settings, whatever the weights say
+    assert preset_settings("weights") == {}
     check = FusionOptions(**preset_settings("tnt-advanced", "Ballroom")).rule()
     assert check.thresholds()[9] == pytest.approx((2.5, 10 / 1300))
 

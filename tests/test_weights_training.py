@@ -45,7 +45,7 @@ from etmvs_cli.training.synth.textures import TextureStyle, draw_texture, make_t
 from etmvs_cli.training.trainer import TrainConfig, train
 from etmvs_cli.weights import default_weights
 from etmvs_cli.io.mvsnet import read_pfm
-from etmvs_cli.weights.record import WEIGHTS_RECORD, checkpoint_hypotheses, workspace_fusion_conf, write_weights_record
+from etmvs_cli.weights.record import WEIGHTS_RECORD, checkpoint_fusion_rule, checkpoint_hypotheses, weights_record, workspace_fusion_conf, write_weights_record
 
 
 # --- photographic textures ---------------------------------------------------------------------
@@ -126,14 +126,14 @@ def test_fusion_takes_the_threshold_the_weights_recommend(fixtures_dir, tmp_path
     shutil.copytree(fixtures_dir / "fusion_dino", workspace)
     views = [0, 1]
     preset = fuse_cloud(workspace, FusionOptions(device="cpu", normals="none", views=views))
-    write_weights_record(workspace, _checkpoint(tmp_path / "ours.ckpt", {"name": "ours", "fusion_conf": 0.2}))
+    write_weights_record(workspace, weights_record(_checkpoint(tmp_path / "ours.ckpt", {"name": "ours", "fusion_conf": 0.2})))
     assert json.loads((workspace / WEIGHTS_RECORD).read_text())["fusion_conf"] == 0.2
     ours = fuse_cloud(workspace, FusionOptions(device="cpu", normals="none", views=views))
     given = fuse_cloud(workspace, FusionOptions(device="cpu", normals="none", views=views, conf=0.55))
     assert ours.num_points > preset.num_points
     assert given.num_points == preset.num_points  # --conf still wins
     assert FusionOptions(method="pcd").for_workspace(workspace).confidence_threshold() == 0.9
-    write_weights_record(workspace, _checkpoint(tmp_path / "authors.ckpt", None))
+    write_weights_record(workspace, weights_record(_checkpoint(tmp_path / "authors.ckpt", None)))
     assert workspace_fusion_conf(workspace) is None  # weights without a card keep the DTU preset
 
 
@@ -256,7 +256,9 @@ def test_paired_views_give_gradients_through_the_expected_depth(fixtures_dir, tm
 def test_self_supervised_training_and_adapting_on_real_photos(fixtures_dir, tmp_path):
     scene = _small_posed_scene(fixtures_dir, tmp_path / "scene")
     hypotheses = {"ndepths": [12, 8, 4, 4], "depth_ratios": [0.5, 0.5, 0.5, 0.5]}
-    init = _checkpoint(tmp_path / "init.ckpt", {"name": "test weights", "fusion_conf": 0.3, "hypotheses": hypotheses})
+    rule = {"first_level": 2, "pixel_step": 0.5, "relative_step": 0.002, "keep_reference_above": None}
+    init = _checkpoint(tmp_path / "init.ckpt", {"name": "test weights", "fusion_conf": 0.3, "hypotheses": hypotheses,
+                                                "fusion_rule": rule})
     result = train(TrainConfig(data=None, self_supervised=(str(scene),), out=str(tmp_path / "run"), init=str(init),
                                views=3, height=64, width=64, batch_size=1, warmup_steps=0, workers=0,
                                device="cpu", log_every=1, max_steps=2))
@@ -279,7 +281,7 @@ def test_self_supervised_training_and_adapting_on_real_photos(fixtures_dir, tmp_
     assert all(w["loss"] > w["loss_stage1"] > 0 for w in windows if w["kind"] == "train")
     weights = json.loads((out / WEIGHTS_RECORD).read_text())
     assert weights["weights"] == str(out / "adapted.ckpt") and weights["fusion_conf"] == 0.3
-    assert weights["hypotheses"] == hypotheses  # the adapted copy keeps its card's recommendations
+    assert weights["hypotheses"] == hypotheses and weights["fusion_rule"] == rule  # the adapted copy keeps its card's recommendations
     stamp = (out / "adapted.ckpt").stat().st_mtime_ns
     run_depth(scene, out, DepthOptions(**{**options.__dict__, "views": [1]}))
     assert (out / "adapted.ckpt").stat().st_mtime_ns == stamp  # reused, not adapted again
@@ -316,6 +318,7 @@ def test_the_bundled_weights_load_in_the_authors_format_with_their_card():
     assert card["name"] == path.stem
     assert 0.0 < card["fusion_conf"] < 1.0
     assert checkpoint_hypotheses(card, path) is not None
+    assert checkpoint_fusion_rule(card, path) is not None  # its levels, chosen on held-out scenes
     assert len(card["calibration"]["bins"]) == len(card["calibration"]["within_1pct"]) == 10
     model = load_checkpoint(path)
     assert sum(p.numel() for p in model.parameters()) == 1_091_516

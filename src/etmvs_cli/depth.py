@@ -35,6 +35,7 @@ from etmvs_cli.weights.record import (
     Hypotheses,
     hypotheses_problem,
     recommended_hypotheses,
+    weights_record,
     write_weights_record,
 )
 
@@ -189,10 +190,13 @@ def run_depth(
 ) -> list[int]:
     """:func:`_run_depth_locked` holding the lock of ``out_dir``: a second run on the same folder
     stops at once with a message naming the first (:func:`etmvs_cli.io.lock.folder_lock`). The
-    temporaries a killed run left there are removed first."""
+    temporaries a killed run left there are removed first, and those of a worker killed during
+    this run (its views redone by another) once every view is written."""
     with folder_lock(out_dir, "etmvs depth"):
         remove_temporaries(out_dir)
-        return _run_depth_locked(scene_dir, out_dir, options, on_view, on_start)
+        written = _run_depth_locked(scene_dir, out_dir, options, on_view, on_start)
+        remove_temporaries(out_dir)
+        return written
 
 
 def _run_depth_locked(
@@ -226,11 +230,12 @@ def _run_depth_locked(
         weights = resolve_weights(options.weights)
         hypotheses = resolve_hypotheses(options, weights)
         options = replace(options, ndepths=hypotheses.ndepths, depth_ratios=hypotheses.depth_ratios)
+        record = weights_record(weights, hypotheses)  # a malformed card fails before any output
     out_dir.mkdir(parents=True, exist_ok=True)
     with atomic_path(out_dir / "pair.txt") as tmp:
         shutil.copyfile(scene.root / "pair.txt", tmp)
     if todo:
-        write_weights_record(out_dir, weights, hypotheses)
+        write_weights_record(out_dir, record)
     if on_start is not None:
         on_start(len(views))
     for view in views:

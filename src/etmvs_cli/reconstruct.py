@@ -314,7 +314,7 @@ def _run_depth(run: _Run) -> dict:
         run.progress.note(f"depth: {describe_flat_views(flat)}")
     used = read_weights_record(run.ws.depth_dir)
     if used is not None:
-        run.summary["weights"] = {key: used.get(key) for key in ("name", "hypotheses", "fusion_conf")}
+        run.summary["weights"] = {key: used.get(key) for key in ("name", "hypotheses", "fusion_conf", "fusion_rule")}
     adapted = read_adapt_record(run.ws.depth_dir) if opts.adapt_minutes > 0 else None
     if adapted is not None:
         run.summary["adapt"] = adapted | {"weights": run.ws.relative(Path(adapted["weights"]))}
@@ -500,11 +500,13 @@ def _validate_before_running(run: _Run, stages: list[str], from_stage: str | Non
                                             or not stage_is_done(run.ws, run.summary, "depth"))
     if depth_will_run:
         from etmvs_cli.depth import DepthOptions, resolve_hypotheses, resolve_weights
+        from etmvs_cli.weights.record import weights_record
 
         depth = run.options.depth
         options = DepthOptions(weights=depth.weights, ndepths=depth.ndepths, depth_ratios=depth.depth_ratios)
         options.validate()
-        resolve_hypotheses(options, resolve_weights(depth.weights))  # a malformed card fails here, not after poses
+        weights = resolve_weights(depth.weights)
+        weights_record(weights, resolve_hypotheses(options, weights))  # a malformed card fails here, not after poses
     if "fusion" in stages:
         from etmvs_cli.fusion import FusionOptions
 

@@ -27,16 +27,20 @@ def fuse(
         "--method", help="dynamic: dynamic-check fusion (the published DTU numbers); "
                          "pcd: fixed thresholds (see --min-views).")] = "dynamic",
     preset: Annotated[str, typer.Option(
-        "--preset", help="The authors' test settings: dtu (the defaults), tnt-intermediate or tnt-advanced "
-                         "(their Tanks and Temples scripts' per-scene confidence threshold and dynamic-check "
-                         "levels; see --scene). Options given explicitly override the preset.")] = "dtu",
+        "--preset", help="weights: what the weights that made the depth maps recommend (WORKSPACE/weights.json: "
+                         "the confidence threshold and dynamic-check levels chosen from their calibration), the "
+                         "DTU settings where they recommend nothing (the authors' weights); or the authors' test "
+                         "settings: dtu, tnt-intermediate or tnt-advanced (their Tanks and Temples scripts' "
+                         "per-scene confidence threshold and dynamic-check levels; see --scene). Options given "
+                         "explicitly override the preset.")] = "weights",
     scene: Annotated[Optional[str], typer.Option(
         "--scene", help="Scene of a per-scene preset, e.g. Family or Auditorium (default: the name of the "
                         "WORKSPACE folder).")] = None,
     conf: Annotated[Optional[float], typer.Option(
         "--conf", help="Keep pixels with confidence above this (default for dynamic: the threshold the "
                        "weights that made the depth maps recommend, read from WORKSPACE/weights.json, else "
-                       "0.55, the DTU preset; 0.9 for pcd; a Tanks and Temples preset sets its scene's).")] = None,
+                       "0.55, the DTU preset (also with --preset dtu); 0.9 for pcd; a Tanks and Temples preset "
+                       "sets its scene's).")] = None,
     views: Annotated[Optional[str], typer.Option(
         "--views", help="Comma-separated reference views to fuse (default: all of pair.txt).")] = None,
     device: Annotated[str, typer.Option("--device", help="auto, cpu or cuda.")] = "auto",

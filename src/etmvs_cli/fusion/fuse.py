@@ -37,12 +37,15 @@ from etmvs_cli.geometry.reprojection import (
 from etmvs_cli.io.atomic import atomic_path, write_text_atomic
 from etmvs_cli.io.ply import write_ply
 from etmvs_cli.run import ClusterOptions, ViewJob, intra_op_threads, map_views
-from etmvs_cli.weights.record import workspace_fusion_conf
+from etmvs_cli.weights.record import workspace_fusion_conf, workspace_fusion_rule
 
 METHODS = ("dynamic", "pcd")
 DEFAULT_CONF = {"dynamic": 0.55, "pcd": 0.9}
 NORMALS = ("open3d", "depth", "none")
 PCD_DEFAULTS = {"min_views": 5, "max_reproj_px": 0.25, "max_rel_depth": 0.001}
+#: The dynamic check's DTU settings (:class:`FusionOptions` defaults), what a weights card's
+#: ``"fusion_rule"`` replaces.
+DTU_DYNAMIC = {"first_level": 1, "pixel_step": 0.5, "relative_step": None, "keep_reference_above": 0.75}
 MAX_AUTO_WORKERS = 4  # each view in flight holds its chunk intermediates (~50 MB) and source stack
 
 
@@ -51,14 +54,17 @@ def _tnt(first_level: int, conf: float, pixel_step: float, relative_step: float)
     ``rel_diff``): levels i = 1..10 within ``i * pixel_step`` px and ``i * relative_step``, the
     witness test from level ``first_level`` on, no reference-depth rule."""
     return {"method": "dynamic", "conf": conf, "first_level": first_level, "pixel_step": pixel_step,
-            "relative_step": relative_step, "keep_reference_above": None}
+            "relative_step": relative_step, "keep_reference_above": None, "follow_weights": False}
 
 
-#: Fusion settings of the authors' test scripts, as :class:`FusionOptions` fields, by preset and
-#: scene ("*": every scene). "dtu" is the defaults (test_dtu_dypcd.py); the Tanks and Temples
-#: presets are test_dypcd_tnt_inter.py's and test_dypcd_tnt_adv.py's per-scene tables.
+#: Fusion settings as :class:`FusionOptions` fields, by preset and scene ("*": every scene).
+#: "weights" (the default) takes what the depth maps' weights recommend (``weights.json``) and
+#: the DTU settings for the rest; the others are the authors' test scripts: "dtu"
+#: (test_dtu_dypcd.py) and the Tanks and Temples per-scene tables of test_dypcd_tnt_inter.py and
+#: test_dypcd_tnt_adv.py.
 PRESETS: dict[str, dict[str, dict]] = {
-    "dtu": {"*": {}},
+    "weights": {"*": {}},
+    "dtu": {"*": {"follow_weights": False}},
     "tnt-intermediate": {
         "Family": _tnt(2, 0.35, 1 / 8, 1 / 1500), "Francis": _tnt(4, 0.4, 1 / 4, 1 / 1500),
         "Horse": _tnt(2, 0.2, 1 / 2, 1 / 1000), "Lighthouse": _tnt(3, 0.75, 1 / 4, 1 / 1000),
@@ -101,6 +107,9 @@ class FusionOptions:
     - ``first_level``, ``pixel_step``, ``relative_step``: dynamic only, see
       :class:`~etmvs_cli.fusion.dynamic.DynamicCheck` (1, 0.5 and None, DTU's rule; the
       Tanks and Temples presets set them per scene, see :data:`PRESETS`).
+    - ``follow_weights``: for the dynamic rule, take what the weights behind the depth maps
+      recommend (the workspace's ``weights.json``): their threshold when ``conf`` is None,
+      their levels when the four dynamic settings above are DTU's (see :meth:`for_workspace`).
     - ``normals``: ``"depth"`` (from each view's depth map, almost free), ``"open3d"`` (plane
       fit to the ``normal_neighbours`` nearest fused points, minutes on a DTU-sized scan) or
       ``"none"``; meshing needs normals.
@@ -124,6 +133,7 @@ class FusionOptions:
     first_level: int = 1
     pixel_step: float = 0.5
     relative_step: float | None = None
+    follow_weights: bool = True
     normals: str = "depth"
     normal_neighbours: int = 20
     save_masks: bool = False
@@ -132,16 +142,31 @@ class FusionOptions:
     chunk_pairs: int = 1 << 18
     cache_views: int = 24
     cluster: ClusterOptions = field(default_factory=ClusterOptions)
+    #: what :meth:`for_workspace` took from the weights' record: "conf" and/or "rule"
+    from_weights: tuple[str, ...] = ()
 
     def confidence_threshold(self) -> float:
         return DEFAULT_CONF[self.method] if self.conf is None else float(self.conf)
 
     def for_workspace(self, workspace: str | Path) -> FusionOptions:
-        """These options with ``conf`` settled for ``workspace``: when none is given, the dynamic
-        rule takes the threshold the weights behind its depth maps recommend (``weights.json``,
-        chosen from their calibration); weights without one keep the DTU preset."""
-        recommended = workspace_fusion_conf(workspace) if self.conf is None and self.method == "dynamic" else None
-        return self if recommended is None else replace(self, conf=recommended)
+        """These options settled for ``workspace``. With ``follow_weights`` and the dynamic rule,
+        what the weights behind its depth maps recommend (``weights.json``) fills in what was
+        not chosen: their threshold (chosen from their calibration) when ``conf`` is None, their
+        levels (chosen on held-out scenes, :mod:`etmvs_cli.fusion.calibration`) when the
+        dynamic settings are DTU's. Weights that recommend nothing keep the DTU preset."""
+        if not self.follow_weights or self.method != "dynamic" or self.from_weights:
+            return self
+        changes: dict = {}
+        taken: list[str] = []
+        conf = workspace_fusion_conf(workspace) if self.conf is None else None
+        if conf is not None:
+            changes["conf"] = conf
+            taken.append("conf")
+        rule = workspace_fusion_rule(workspace)
+        if rule is not None and all(getattr(self, key) == value for key, value in DTU_DYNAMIC.items()):
+            changes |= rule
+            taken.append("rule")
+        return replace(self, **changes, from_weights=tuple(taken)) if changes else self
 
     def rule(self) -> ConsistencyRule:
         """The consistency rule these options describe; :class:`InputError` when they disagree."""
@@ -503,6 +528,7 @@ def _stats_document(workspace, out_ply: Path, cloud: FusedCloud, options: Fusion
         "method": options.method,
         "conf": options.confidence_threshold(),
         "rule": options.rule().describe(),
+        "from_weights": list(options.from_weights),
         "num_points": cloud.num_points,
         "num_views": len(cloud.views),
         "seconds": {k: round(v, 4) for k, v in seconds.items()},

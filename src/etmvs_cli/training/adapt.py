@@ -139,7 +139,7 @@ def adapt_to_scene(scene_dir: str | Path, weights: str | Path, out_dir: str | Pa
     card = read_card(weights)
     adapted_card = {"name": f"{card.get('name') or Path(weights).stem}, adapted to {scene.root.name}",
                     "adapted_from": str(weights), "adapt_minutes": minutes, "adapt_steps": result.steps}
-    adapted_card |= {key: card[key] for key in ("fusion_conf", "hypotheses") if key in card}
+    adapted_card |= {key: card[key] for key in ("fusion_conf", "fusion_rule", "hypotheses") if key in card}
     export_weights(run_dir / "weights.ckpt", dest, adapted_card)
     adapted = AdaptResult(dest, minutes, result.steps, time.monotonic() - started, result.first_loss,
                           result.last_loss, anchor_scenes, anchor_seconds)

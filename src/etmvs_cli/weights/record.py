@@ -8,10 +8,14 @@ A card (the ``"etmvs"`` entry of a checkpoint we export) may recommend two thing
   authors' DTU setting;
 - ``"fusion_conf"``: the confidence threshold chosen from the weights' calibration
   (:mod:`etmvs_cli.training.calibration`); fusion reads it when no ``--conf`` is given, weights
-  without one keep the method's DTU preset.
+  without one keep the method's DTU preset;
+- ``"fusion_rule"``: the dynamic check's levels, ``{"first_level", "pixel_step",
+  "relative_step", "keep_reference_above"}`` (:class:`etmvs_cli.fusion.dynamic.DynamicCheck`),
+  chosen on held-out scenes with exact depth (:mod:`etmvs_cli.fusion.calibration`); fusion
+  uses it in place of the DTU levels unless told otherwise.
 
 ``etmvs depth`` writes ``weights.json`` beside its depth maps: the checkpoint, the name on its
-card, the hypotheses the maps were made with and the recommended fusion threshold.
+card, the hypotheses the maps were made with and the recommended fusion threshold and rule.
 """
 
 from __future__ import annotations
@@ -32,6 +36,35 @@ def checkpoint_fusion_conf(card: dict | None) -> float | None:
     """The fusion threshold a weights card recommends, or ``None`` (e.g. the authors' weights)."""
     value = (card or {}).get("fusion_conf")
     return float(value) if isinstance(value, (int, float)) else None
+
+
+#: The dynamic-check settings a card's ``"fusion_rule"`` may give (all of them, ``null`` allowed
+#: for the last two as :class:`~etmvs_cli.fusion.dynamic.DynamicCheck` takes them).
+FUSION_RULE_KEYS = ("first_level", "pixel_step", "relative_step", "keep_reference_above")
+
+
+def checkpoint_fusion_rule(card: dict | None, origin: str | Path = "checkpoint") -> dict | None:
+    """The dynamic-check settings a weights card recommends (the :data:`FUSION_RULE_KEYS`, as
+    :class:`etmvs_cli.fusion.FusionOptions` fields), or ``None`` when it names none;
+    :class:`CheckpointError` naming ``origin`` when the entry is malformed."""
+    from etmvs_cli.errors import InputError
+    from etmvs_cli.fusion.dynamic import DynamicCheck
+
+    entry = (card or {}).get("fusion_rule")
+    if entry is None:
+        return None
+    if not isinstance(entry, dict) or set(entry) != set(FUSION_RULE_KEYS):
+        raise CheckpointError(f"{origin}: the card's fusion_rule must give exactly {', '.join(FUSION_RULE_KEYS)}: "
+                              f"{entry!r}")
+    try:
+        rule = {"first_level": int(entry["first_level"]), "pixel_step": float(entry["pixel_step"]),
+                "relative_step": None if entry["relative_step"] is None else float(entry["relative_step"]),
+                "keep_reference_above": (None if entry["keep_reference_above"] is None
+                                         else float(entry["keep_reference_above"]))}
+        DynamicCheck(**rule)
+    except (TypeError, ValueError, InputError) as exc:
+        raise CheckpointError(f"{origin}: the card's fusion_rule is not a dynamic check: {exc}") from exc
+    return rule
 
 
 @dataclass(frozen=True)
@@ -90,14 +123,19 @@ def read_card(checkpoint: str | Path) -> dict:
     return card if isinstance(card, dict) else {}
 
 
-def write_weights_record(out_dir: str | Path, checkpoint: str | Path, hypotheses: Hypotheses | None = None) -> Path:
-    """Write ``out_dir/weights.json``: the checkpoint that made the depth maps, its card's name,
-    the ``hypotheses`` they were made with (default: what the card recommends) and its
-    recommended fusion threshold (``null`` when the card has none)."""
+def weights_record(checkpoint: str | Path, hypotheses: Hypotheses | None = None) -> dict:
+    """What ``weights.json`` says of depth maps made by ``checkpoint``: the file, its card's
+    name, the ``hypotheses`` they were made with (default: what the card recommends) and its
+    recommended fusion threshold and rule (``null`` when the card has none).
+    :class:`CheckpointError` when the card is malformed, so a run can fail before any output."""
     card = read_card(checkpoint)
     hypotheses = hypotheses or checkpoint_hypotheses(card, checkpoint) or Hypotheses()
-    record = {"weights": str(checkpoint), "name": card.get("name"), "hypotheses": hypotheses.record(),
-              "fusion_conf": checkpoint_fusion_conf(card)}
+    return {"weights": str(checkpoint), "name": card.get("name"), "hypotheses": hypotheses.record(),
+            "fusion_conf": checkpoint_fusion_conf(card), "fusion_rule": checkpoint_fusion_rule(card, checkpoint)}
+
+
+def write_weights_record(out_dir: str | Path, record: dict) -> Path:
+    """Write ``out_dir/weights.json`` (a :func:`weights_record`)."""
     path = Path(out_dir) / WEIGHTS_RECORD
     write_text_atomic(path, json.dumps(record, indent=1) + "\n")
     return path
@@ -117,3 +155,10 @@ def workspace_fusion_conf(workspace: str | Path) -> float | None:
     """The fusion threshold recorded in a depth workspace's ``weights.json``, if any."""
     value = (read_weights_record(workspace) or {}).get("fusion_conf")
     return float(value) if isinstance(value, (int, float)) else None
+
+
+def workspace_fusion_rule(workspace: str | Path) -> dict | None:
+    """The dynamic-check settings recorded in a depth workspace's ``weights.json``, if any;
+    :class:`CheckpointError` naming the file when the entry is malformed."""
+    record = read_weights_record(workspace) or {}
+    return checkpoint_fusion_rule(record, Path(workspace) / WEIGHTS_RECORD)
