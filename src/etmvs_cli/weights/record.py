@@ -1,6 +1,6 @@
 """Which weights made a depth workspace, and the settings their card recommends.
 
-A card (the ``"etmvs"`` entry of a checkpoint we export) may recommend two things:
+A card (the ``"etmvs"`` entry of a checkpoint we export) may recommend three things:
 
 - ``"hypotheses"``: ``{"ndepths": [4 ints], "depth_ratios": [4 numbers]}``, the depth
   hypotheses per cascade stage the weights were measured with; ``etmvs depth`` runs them when
