@@ -25,7 +25,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
 from etmvs_cli.depth import DepthOptions, resolve_weights, run_depth  # noqa: E402
 from etmvs_cli.fusion.calibration import DTU_RULE, RULE_GRID, choose_rule, format_scores, score_rules  # noqa: E402
-from etmvs_cli.fusion.fuse import DTU_DYNAMIC  # noqa: E402
 
 
 def main() -> None:
@@ -62,8 +61,7 @@ def main() -> None:
         print(f"chosen: {chosen}: keeps {best.kept_share:.4f} of the pixels ({best.kept_share / max(base.kept_share, 1e-12):.2f}x "
               f"the DTU levels' {base.kept_share:.4f}), {best.precision:.4f} of them within 1 % "
               f"(DTU levels {base.precision:.4f})")
-        entry = {key: RULE_GRID[chosen].get(key, DTU_DYNAMIC[key]) for key in DTU_DYNAMIC}
-        print("card entry: " + json.dumps({"fusion_rule": entry}))
+        print("card entry: " + json.dumps({"fusion_rule": RULE_GRID[chosen]}))
 
 
 if __name__ == "__main__":

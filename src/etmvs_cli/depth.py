@@ -33,8 +33,9 @@ from etmvs_cli.scene import Scene, ViewSet
 from etmvs_cli.weights import default_weights
 from etmvs_cli.weights.record import (
     Hypotheses,
+    checkpoint_hypotheses,
     hypotheses_problem,
-    recommended_hypotheses,
+    read_card,
     weights_record,
     write_weights_record,
 )
@@ -96,14 +97,23 @@ def resolve_weights(weights: Path | None) -> Path:
     return bundled
 
 
-def resolve_hypotheses(options: DepthOptions, weights: Path) -> Hypotheses:
+def resolve_hypotheses(options: DepthOptions, weights: Path, card: dict | None = None) -> Hypotheses:
     """The hypotheses a run uses: each of ``options.ndepths`` / ``options.depth_ratios`` given,
-    else what the card of ``weights`` recommends, else the authors' DTU setting."""
+    else what the card of ``weights`` recommends (``card``, when already read), else the
+    authors' DTU setting."""
     if options.ndepths is not None and options.depth_ratios is not None:  # no need to open the checkpoint
         return Hypotheses(tuple(options.ndepths), tuple(options.depth_ratios))
-    recommended = recommended_hypotheses(weights)
+    recommended = checkpoint_hypotheses(read_card(weights) if card is None else card, weights) or Hypotheses()
     return Hypotheses(tuple(options.ndepths or recommended.ndepths),
                       tuple(options.depth_ratios or recommended.depth_ratios))
+
+
+def resolve_record(options: DepthOptions, weights: Path) -> tuple[Hypotheses, dict]:
+    """The hypotheses a run uses (:func:`resolve_hypotheses`) and the ``weights.json`` record of
+    its maps, from one read of the card; :class:`CheckpointError` when the card is malformed."""
+    card = read_card(weights)
+    hypotheses = resolve_hypotheses(options, weights, card)
+    return hypotheses, weights_record(weights, hypotheses, card)
 
 
 def output_paths(out_dir: Path, view: int) -> dict[str, Path]:
@@ -228,9 +238,8 @@ def _run_depth_locked(
         options = replace(options, weights=adapted.weights)
     if todo:  # every worker gets the same, resolved hypotheses
         weights = resolve_weights(options.weights)
-        hypotheses = resolve_hypotheses(options, weights)
+        hypotheses, record = resolve_record(options, weights)  # a malformed card fails before any output
         options = replace(options, ndepths=hypotheses.ndepths, depth_ratios=hypotheses.depth_ratios)
-        record = weights_record(weights, hypotheses)  # a malformed card fails before any output
     out_dir.mkdir(parents=True, exist_ok=True)
     with atomic_path(out_dir / "pair.txt") as tmp:
         shutil.copyfile(scene.root / "pair.txt", tmp)

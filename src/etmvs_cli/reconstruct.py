@@ -499,14 +499,12 @@ def _validate_before_running(run: _Run, stages: list[str], from_stage: str | Non
     depth_will_run = "depth" in stages and (redo_from <= STAGES.index("depth")
                                             or not stage_is_done(run.ws, run.summary, "depth"))
     if depth_will_run:
-        from etmvs_cli.depth import DepthOptions, resolve_hypotheses, resolve_weights
-        from etmvs_cli.weights.record import weights_record
+        from etmvs_cli.depth import DepthOptions, resolve_record, resolve_weights
 
         depth = run.options.depth
         options = DepthOptions(weights=depth.weights, ndepths=depth.ndepths, depth_ratios=depth.depth_ratios)
         options.validate()
-        weights = resolve_weights(depth.weights)
-        weights_record(weights, resolve_hypotheses(options, weights))  # a malformed card fails here, not after poses
+        resolve_record(options, resolve_weights(depth.weights))  # a malformed card fails here, not after poses
     if "fusion" in stages:
         from etmvs_cli.fusion import FusionOptions
 

@@ -99,8 +99,9 @@ def score_rules(workspaces: Sequence[tuple[Path, Path]], rules: dict[str, dict] 
             raise InputError(f"no ground-truth depth map for view {missing[0]}", gt_dir)
         depths = {view: read_depth_map(path) for view, path in estimates.items()}
         gts = {view: resize_nearest(read_depth_map(truths[view]), *depth.shape) for view, depth in depths.items()}
+        conf = workspace_fusion_conf(workspace)
         for name, settings in rules.items():
-            options = FusionOptions(method="dynamic", conf=workspace_fusion_conf(workspace), device=device,
+            options = FusionOptions(method="dynamic", conf=conf, device=device,
                                     normals="none", save_masks=True, follow_weights=False, **settings)
             with tempfile.TemporaryDirectory() as masks:
                 fuse_cloud(workspace, options, mask_dir=Path(masks))

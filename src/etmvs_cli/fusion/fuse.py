@@ -37,7 +37,12 @@ from etmvs_cli.geometry.reprojection import (
 from etmvs_cli.io.atomic import atomic_path, write_text_atomic
 from etmvs_cli.io.ply import write_ply
 from etmvs_cli.run import ClusterOptions, ViewJob, intra_op_threads, map_views
-from etmvs_cli.weights.record import workspace_fusion_conf, workspace_fusion_rule
+from etmvs_cli.weights.record import (
+    WEIGHTS_RECORD,
+    checkpoint_fusion_conf,
+    checkpoint_fusion_rule,
+    read_weights_record,
+)
 
 METHODS = ("dynamic", "pcd")
 DEFAULT_CONF = {"dynamic": 0.55, "pcd": 0.9}
@@ -156,13 +161,14 @@ class FusionOptions:
         dynamic settings are DTU's. Weights that recommend nothing keep the DTU preset."""
         if not self.follow_weights or self.method != "dynamic" or self.from_weights:
             return self
+        record = read_weights_record(workspace) or {}
         changes: dict = {}
         taken: list[str] = []
-        conf = workspace_fusion_conf(workspace) if self.conf is None else None
+        conf = checkpoint_fusion_conf(record) if self.conf is None else None
         if conf is not None:
             changes["conf"] = conf
             taken.append("conf")
-        rule = workspace_fusion_rule(workspace)
+        rule = checkpoint_fusion_rule(record, Path(workspace) / WEIGHTS_RECORD)
         if rule is not None and all(getattr(self, key) == value for key, value in DTU_DYNAMIC.items()):
             changes |= rule
             taken.append("rule")

@@ -7,7 +7,7 @@ another. A :class:`CalibrationTable` measures it on held-out views with exact de
 :func:`choose_threshold` picks the lowest confidence that keeps pixels at least as often
 right (within 1 %) as the DTU preset does: as many pixels as possible, no less precise. The
 chosen value travels in the weights' card (``"fusion_conf"``) and from there into every depth
-workspace those weights make (``weights.json``), where fusion reads it (:func:`etmvs_cli.weights.record.workspace_fusion_conf`).
+workspace those weights make (``weights.json``), where fusion reads it (:meth:`etmvs_cli.fusion.FusionOptions.for_workspace`).
 """
 
 from __future__ import annotations

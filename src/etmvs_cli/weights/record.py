@@ -24,7 +24,7 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
-from etmvs_cli.errors import CheckpointError
+from etmvs_cli.errors import CheckpointError, InputError
 from etmvs_cli.io.atomic import write_text_atomic
 from etmvs_cli.model.etmvsnet import AUTHORS_DEPTH_RATIOS, AUTHORS_NDEPTHS, NUM_STAGES
 
@@ -47,8 +47,7 @@ def checkpoint_fusion_rule(card: dict | None, origin: str | Path = "checkpoint")
     """The dynamic-check settings a weights card recommends (the :data:`FUSION_RULE_KEYS`, as
     :class:`etmvs_cli.fusion.FusionOptions` fields), or ``None`` when it names none;
     :class:`CheckpointError` naming ``origin`` when the entry is malformed."""
-    from etmvs_cli.errors import InputError
-    from etmvs_cli.fusion.dynamic import DynamicCheck
+    from etmvs_cli.fusion.dynamic import DynamicCheck  # here: etmvs_cli.fusion imports this module
 
     entry = (card or {}).get("fusion_rule")
     if entry is None:
@@ -123,12 +122,13 @@ def read_card(checkpoint: str | Path) -> dict:
     return card if isinstance(card, dict) else {}
 
 
-def weights_record(checkpoint: str | Path, hypotheses: Hypotheses | None = None) -> dict:
+def weights_record(checkpoint: str | Path, hypotheses: Hypotheses | None = None, card: dict | None = None) -> dict:
     """What ``weights.json`` says of depth maps made by ``checkpoint``: the file, its card's
     name, the ``hypotheses`` they were made with (default: what the card recommends) and its
-    recommended fusion threshold and rule (``null`` when the card has none).
-    :class:`CheckpointError` when the card is malformed, so a run can fail before any output."""
-    card = read_card(checkpoint)
+    recommended fusion threshold and rule (``null`` when the card has none). ``card``: the
+    checkpoint's card when already read. :class:`CheckpointError` when the card is malformed,
+    so a run can fail before any output."""
+    card = read_card(checkpoint) if card is None else card
     hypotheses = hypotheses or checkpoint_hypotheses(card, checkpoint) or Hypotheses()
     return {"weights": str(checkpoint), "name": card.get("name"), "hypotheses": hypotheses.record(),
             "fusion_conf": checkpoint_fusion_conf(card), "fusion_rule": checkpoint_fusion_rule(card, checkpoint)}
@@ -155,10 +155,3 @@ def workspace_fusion_conf(workspace: str | Path) -> float | None:
     """The fusion threshold recorded in a depth workspace's ``weights.json``, if any."""
     value = (read_weights_record(workspace) or {}).get("fusion_conf")
     return float(value) if isinstance(value, (int, float)) else None
-
-
-def workspace_fusion_rule(workspace: str | Path) -> dict | None:
-    """The dynamic-check settings recorded in a depth workspace's ``weights.json``, if any;
-    :class:`CheckpointError` naming the file when the entry is malformed."""
-    record = read_weights_record(workspace) or {}
-    return checkpoint_fusion_rule(record, Path(workspace) / WEIGHTS_RECORD)
