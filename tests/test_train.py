@@ -471,3 +471,41 @@ def test_exported_weights_hold_the_model_and_the_card(tmp_path):
     save_checkpoint(source, model)
     with pytest.raises(CheckpointError, match=f"{source}: tensor .* non-finite"):
         export_weights(source, tmp_path / "bad.ckpt", {})
+
+
+def test_averaged_weights_are_the_mean_of_the_sources(tmp_path):
+    from etmvs_cli.model import load_checkpoint
+    from etmvs_cli.training.export import average_weights
+
+    sources, states = [], []
+    for seed in (1, 2, 3):
+        torch.manual_seed(seed)
+        model = ETMVSNet()
+        with torch.no_grad():  # batch-norm statistics differ between the sources too
+            for name, buffer in model.named_buffers():
+                if buffer.is_floating_point():
+                    buffer.uniform_(0.5, 1.5)
+        states.append({k: v.clone() for k, v in model.state_dict().items()})
+        sources.append(tmp_path / f"fine_tune_{seed}.ckpt")
+        save_checkpoint(sources[-1], model, epoch=seed)
+    dest = average_weights(sources, tmp_path / "soup.ckpt", {"name": "soup"})
+    content = torch.load(dest, weights_only=True)
+    assert content["epoch"] == 3 and content["etmvs"] == {"name": "soup"}
+    averaged = load_checkpoint(dest).state_dict()
+    floats = [k for k, v in averaged.items() if v.is_floating_point()]
+    assert any("running_var" in k for k in floats) and any(k.endswith("weight") for k in floats)
+    assert all(not torch.equal(states[0][k], states[1][k]) for k in floats if "running" in k or k.endswith("conv.weight"))
+    for name in floats:
+        expected = (states[0][name].double() + states[1][name].double() + states[2][name].double()) / 3
+        torch.testing.assert_close(averaged[name], expected.float(), rtol=0, atol=1e-6)
+    counts = [k for k, v in averaged.items() if not v.is_floating_point()]
+    assert counts and all(torch.equal(averaged[k], states[0][k]) for k in counts)
+
+    one = average_weights(sources[:1], tmp_path / "one.ckpt", {})
+    assert all(torch.equal(v, states[0][k]) for k, v in load_checkpoint(one).state_dict().items())
+    with pytest.raises(CheckpointError, match="no checkpoints to average"):
+        average_weights([], tmp_path / "none.ckpt", {})
+    missing = tmp_path / "missing.ckpt"
+    with pytest.raises(CheckpointError, match=f"{missing}: no such checkpoint"):
+        average_weights([sources[0], missing], tmp_path / "bad.ckpt", {})
+    assert not (tmp_path / "bad.ckpt").exists()

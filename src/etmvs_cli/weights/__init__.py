@@ -6,7 +6,7 @@ from pathlib import Path
 
 WEIGHTS_DIR = Path(__file__).resolve().parent
 #: The checkpoint ``etmvs depth`` and ``etmvs reconstruct`` use when ``--weights`` is not given.
-DEFAULT_WEIGHTS_NAME = "etmvs_synth_v5.ckpt"
+DEFAULT_WEIGHTS_NAME = "etmvs_synth_v9.ckpt"
 
 
 def default_weights() -> Path | None:
