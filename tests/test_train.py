@@ -481,10 +481,12 @@ def test_averaged_weights_are_the_mean_of_the_sources(tmp_path):
     for seed in (1, 2, 3):
         torch.manual_seed(seed)
         model = ETMVSNet()
-        with torch.no_grad():  # batch-norm statistics differ between the sources too
-            for name, buffer in model.named_buffers():
+        with torch.no_grad():  # batch-norm statistics and step counts differ between the sources too
+            for buffer in model.buffers():
                 if buffer.is_floating_point():
                     buffer.uniform_(0.5, 1.5)
+                else:
+                    buffer.fill_(100 * seed)
         states.append({k: v.clone() for k, v in model.state_dict().items()})
         sources.append(tmp_path / f"fine_tune_{seed}.ckpt")
         save_checkpoint(sources[-1], model, epoch=seed)
@@ -499,7 +501,7 @@ def test_averaged_weights_are_the_mean_of_the_sources(tmp_path):
         expected = (states[0][name].double() + states[1][name].double() + states[2][name].double()) / 3
         torch.testing.assert_close(averaged[name], expected.float(), rtol=0, atol=1e-6)
     counts = [k for k, v in averaged.items() if not v.is_floating_point()]
-    assert counts and all(torch.equal(averaged[k], states[0][k]) for k in counts)
+    assert counts and all(int(averaged[k]) == 100 for k in counts)  # the first source's
 
     one = average_weights(sources[:1], tmp_path / "one.ckpt", {})
     assert all(torch.equal(v, states[0][k]) for k, v in load_checkpoint(one).state_dict().items())

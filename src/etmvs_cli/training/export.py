@@ -34,9 +34,10 @@ def average_weights(sources: Sequence[str | Path], dest: str | Path, card: dict[
     Fine-tunes of one checkpoint (different data order, views or hypotheses) usually sit in one
     basin of the loss, and their average often generalises better than any one of them (a
     "model soup", Wortsman et al., ICML 2022); weights that do not share an ancestor do not
-    average into anything useful, so check the result as any new weights are checked. Floating-point tensors, batch-norm statistics included, are
-    averaged; integer buffers (batch-norm step counts) are taken from the first source. The
-    epoch is the largest of the sources'.
+    average into anything useful, so check the result as any new weights are checked.
+    Floating-point tensors, batch-norm statistics included, are averaged; integer buffers
+    (batch-norm step counts) are taken from the first source. The epoch is the largest of the
+    sources'.
 
     Raises:
         CheckpointError: no source, a source that is not an ET-MVSNet checkpoint or holds a
@@ -51,12 +52,10 @@ def average_weights(sources: Sequence[str | Path], dest: str | Path, card: dict[
         epoch = max(epoch, int(content.get("epoch", 0)))
         model = load_checkpoint(content, origin=str(source))
         for name, value in model.state_dict().items():
-            if not value.is_floating_point():
-                total.setdefault(name, value.clone())
-            elif name in total:
-                total[name] += value.double()
+            if value.is_floating_point():
+                total[name] = total.get(name, 0) + value.double()
             else:
-                total[name] = value.double()
+                total.setdefault(name, value.clone())
     reference = model.state_dict()  # the last source's model receives the average
     model.load_state_dict({name: (value / len(sources)).to(reference[name].dtype) if value.is_floating_point() else value
                            for name, value in total.items()})
