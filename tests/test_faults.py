@@ -371,3 +371,21 @@ def test_a_second_reconstruct_on_a_locked_workspace_stops(tmp_path):
         result = run_cli("import", tmp_path, "--workspace", workspace)
         assert_one_line_error(result, "another run is writing into this folder")
     assert not (workspace / "summary.json").exists()
+
+
+@pytest.mark.slow
+def test_fusion_clears_the_temporaries_of_its_outputs_only(tiny_depth, tmp_path):
+    """What a killed writer of these outputs left (a view worker dies between writing a mask's
+    temporary and renaming it) goes; another file's temporary in the same folder stays."""
+    cloud, masks = tmp_path / "cloud.ply", tmp_path / "cloud_masks"
+    masks.mkdir()
+    stale = [masks / ".00000001_geo.k3j9x0q2.tmp.png", tmp_path / ".cloud.a8d2m4z1.tmp.ply",
+             tmp_path / ".cloud.stats.q0w9e8r7.tmp.json"]
+    others = [tmp_path / ".cloud2.a8d2m4z1.tmp.ply", tmp_path / ".other.b7c6v5n4.tmp.ply"]
+    for path in stale + others:
+        path.write_bytes(b"half")
+    result = run_cli("fuse", tiny_depth, "--out", cloud, "--save-masks", "--device", "cpu", "--conf", "0.3")
+    assert result.exit_code == 0, result.output
+    assert [p for p in stale if p.exists()] == []
+    assert all(p.exists() for p in others)
+    assert check_left_behind(tmp_path) == sorted(others)

@@ -109,16 +109,22 @@ def test_depth_killed_anywhere(scene, checkpoint, straight_depth, tmp_path):
 
 def test_fuse_killed_anywhere(straight_depth, tmp_path):
     depth = Path(shutil.copytree(straight_depth[0], tmp_path / "depth"))
-    args = lambda cloud: ["fuse", depth, "--out", cloud, "--device", "cpu", "--conf", "0.3"]  # noqa: E731
+    args = lambda cloud: ["fuse", depth, "--out", cloud, "--device", "cpu", "--conf", "0.3",  # noqa: E731
+                          "--save-masks"]
     _timed(*args(tmp_path / "straight.ply"))
     cloud = tmp_path / "killed.ply"
-    _kill_during_write(args(cloud), write=1)  # the PLY, half written
+    masks = 3 * 3  # photometric, geometric and final masks of each of the 3 views come first
+    _kill_during_write(args(cloud), write=2)  # a mask, half written
+    assert check_left_behind(tmp_path)  # its hidden temporary
+    _kill_during_write(args(cloud), write=masks + 1)  # the PLY
     assert not cloud.exists()
     check_left_behind(tmp_path)
-    _kill_during_write(args(cloud), write=2)  # its statistics
+    _kill_during_write(args(cloud), write=masks + 2)  # its statistics
     check_left_behind(tmp_path)
     assert run_etmvs(*args(cloud)).returncode == 0
     assert cloud.read_bytes() == (tmp_path / "straight.ply").read_bytes()
+    assert check_left_behind(tmp_path) == []  # the last run cleared the temporaries of the killed ones
+    _same_files(tmp_path / "straight_masks", tmp_path / "killed_masks", _relative_files(tmp_path / "straight_masks"))
 
 
 def test_reconstruct_killed_anywhere(scene, checkpoint, tmp_path):

@@ -34,7 +34,12 @@ from etmvs_cli.geometry.reprojection import (
     reprojection_errors,
     round_trip_cameras,
 )
-from etmvs_cli.io.atomic import atomic_path, write_text_atomic
+from etmvs_cli.io.atomic import (
+    atomic_path,
+    remove_temporaries,
+    remove_temporaries_of,
+    write_text_atomic,
+)
 from etmvs_cli.io.ply import write_ply
 from etmvs_cli.run import ClusterOptions, ViewJob, intra_op_threads, map_views
 from etmvs_cli.weights.record import (
@@ -301,6 +306,8 @@ def fuse_workspace(
     out_ply = Path(out_ply)
     started = time.perf_counter()
     mask_dir = mask_dir_for(out_ply) if options.save_masks else None
+    stats_path = stats_path_for(out_ply) if options.write_stats else None
+    _remove_stale_temporaries(out_ply, stats_path, mask_dir)
     cloud = fuse_cloud(workspace, options, progress=progress, mask_dir=mask_dir)
     fused_at = time.perf_counter()
     if cloud.num_points == 0:
@@ -313,12 +320,22 @@ def fuse_workspace(
     written_at = time.perf_counter()
     seconds = {"fusion": fused_at - started, "normals": normals_at - fused_at,
                "write": written_at - normals_at, "total": written_at - started}
-    stats_path = stats_path_for(out_ply) if options.write_stats else None
     if stats_path is not None:
         write_text_atomic(stats_path, json.dumps(_stats_document(workspace, out_ply, cloud, options, seconds),
                                                  indent=2) + "\n")
+    _remove_stale_temporaries(out_ply, stats_path, mask_dir)  # those of a view worker killed in this run
     return FusionResult(ply_path=out_ply, stats_path=stats_path, mask_dir=mask_dir, views=cloud.views,
                         points=cloud.points, colors=cloud.colors, normals=normals, seconds=seconds)
+
+
+def _remove_stale_temporaries(out_ply: Path, stats_path: Path | None, mask_dir: Path | None) -> None:
+    """Remove the hidden temporaries that killed writes of these outputs left behind: beside the
+    PLY and its statistics only their own, in the mask folder (which is the output's) all."""
+    for path in (out_ply, stats_path):
+        if path is not None:
+            remove_temporaries_of(path)
+    if mask_dir is not None:
+        remove_temporaries(mask_dir)
 
 
 def fuse_cloud(

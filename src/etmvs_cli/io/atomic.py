@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import glob
 import os
 import re
 import tempfile
@@ -63,6 +64,24 @@ def remove_temporaries(folder: str | Path) -> list[Path]:
         if path.is_file() and is_temporary(path):
             path.unlink(missing_ok=True)
             removed.append(path)
+    return removed
+
+
+def remove_temporaries_of(path: str | Path) -> list[Path]:
+    """Remove the temporaries that killed :func:`atomic_path` ``(path)`` blocks left beside
+    ``path``; returns them. Those of other files in the folder are left alone.
+
+    Only safe while no other process writes ``path``.
+    """
+    path = Path(path)
+    if not path.parent.is_dir():
+        return []
+    own = re.compile(rf"^\.{re.escape(path.stem)}\.[A-Za-z0-9_]{{8}}\.tmp{re.escape(path.suffix)}$")
+    removed = []
+    for candidate in path.parent.glob(f".{glob.escape(path.stem)}.*.tmp*"):
+        if candidate.is_file() and own.match(candidate.name):
+            candidate.unlink(missing_ok=True)
+            removed.append(candidate)
     return removed
 
 
