@@ -306,6 +306,13 @@ def hypotheses_of(checkpoint: Path, specs: list[str]) -> list[Hypotheses]:
     return chosen
 
 
+def hypotheses_label(hypotheses: Hypotheses, with_ratios: bool) -> str:
+    """The hypotheses' name in a row label: the counts per stage, and the half-widths when two
+    variants share the counts (they would otherwise get one row between them)."""
+    label = ",".join(map(str, hypotheses.ndepths))
+    return f"{label}/{','.join(f'{r:g}' for r in hypotheses.depth_ratios)}" if with_ratios else label
+
+
 def main() -> int:
     torch.set_num_threads(ARGS.threads)
     device = resolve_device(ARGS.device)
@@ -318,8 +325,9 @@ def main() -> int:
     methods, checkpoints, networks = {}, {}, {}
     for base, checkpoint in [("trained", Path(weights)), *((other.stem, other) for other in ARGS.compare)]:
         variants = hypotheses_of(checkpoint, ARGS.hypotheses)
+        same_ndepths = len({h.ndepths for h in variants}) < len(variants)
         for hypotheses in variants:
-            name = base if len(variants) == 1 else f"{base} {','.join(map(str, hypotheses.ndepths))}"
+            name = base if len(variants) == 1 else f"{base} {hypotheses_label(hypotheses, same_ndepths)}"
             model = ETMVSNet(ndepths=hypotheses.ndepths, depth_ratios=hypotheses.depth_ratios)
             model = load_checkpoint(checkpoint, model=model).to(device).eval()
             methods[name] = lambda s, model=model: network_depth(model, s, device)
