@@ -81,7 +81,7 @@ def main() -> int:
             truth = true_normals(cloud.points.astype(np.float64))
             angles = angle_degrees(normals.astype(np.float64), truth)
             towards = np.einsum("ij,ij->i", cloud.viewpoints - cloud.points, normals) > 0
-            mesh, _ = poisson_mesh(cloud.points, normals, cloud.colors, MeshOptions(depth=args.mesh_depth))
+            mesh, *_ = poisson_mesh(cloud.points, normals, cloud.colors, MeshOptions(depth=args.mesh_depth))
             vertices = np.asarray(mesh.vertices)
             accuracy = distance_to_surface(vertices) / SPHERE_RADIUS
             # completeness: the fused points projected onto the true surface stand for its seen part

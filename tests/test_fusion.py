@@ -263,6 +263,31 @@ def test_mesh_from_fused_fixture_cloud(fixtures_dir, tmp_path):
     assert (vertices >= low - 0.03 * extent).all() and (vertices <= high + 0.03 * extent).all()
 
 
+def _sphere(count: int) -> np.ndarray:
+    """(count, 3) points spread evenly over the unit sphere (a Fibonacci lattice)."""
+    k = np.arange(count) + 0.5
+    polar, azimuth = np.arccos(1 - 2 * k / count), np.pi * (1 + 5 ** 0.5) * k
+    return np.stack([np.cos(azimuth) * np.sin(polar), np.sin(azimuth) * np.sin(polar), np.cos(polar)], axis=1)
+
+
+def test_a_few_stray_points_do_not_coarsen_the_mesh(tmp_path):
+    surface = _sphere(20000)
+    strays = 30 * _sphere(20)  # 0.1 % of the points, 30 radii away
+    cloud = np.concatenate([surface, strays])
+
+    def mesh(points, **options):
+        result = mesh_point_cloud(points, points, None, tmp_path / "mesh.ply", MeshOptions(depth=7, **options))
+        return result, np.asarray(o3d.io.read_triangle_mesh(str(result.path)).vertices)
+
+    clean, _ = mesh(surface)
+    meshed, vertices = mesh(cloud)
+    assert meshed.stray_points == len(strays) and clean.stray_points == 0  # every surface point meshed
+    assert abs(meshed.num_vertices - clean.num_vertices) < 0.05 * clean.num_vertices
+    assert np.abs(vertices).max() < 1.1
+    kept_all, _ = mesh(cloud, stray_share=0)  # the octree spans the strays: cells 30 times as large
+    assert kept_all.stray_points == 0 and kept_all.num_vertices < 0.2 * clean.num_vertices
+
+
 # --- bad input through the real command line ----------------------------------------------------
 def _run_fuse(workspace: Path, out: Path, *extra: str):
     result = CliRunner().invoke(app, ["fuse", str(workspace), "--out", str(out), "--device", "cpu",

@@ -350,7 +350,8 @@ def _run_mesh(run: _Run) -> dict:
     options = MeshOptions() if run.options.mesh.depth is None else MeshOptions(depth=run.options.mesh.depth)
     result = mesh_from_ply(run.ws.cloud_path, run.ws.mesh_path, options)
     run.progress.update("mesh", done=1, total=1)
-    details = {"vertices": int(result.num_vertices), "faces": int(result.num_triangles)}
+    details = {"vertices": int(result.num_vertices), "faces": int(result.num_triangles),
+               "stray_points": int(result.stray_points)}
     run.summary["mesh"] = details
     run.summary.setdefault("outputs", {})["mesh"] = run.ws.relative(run.ws.mesh_path)
     return details

@@ -101,7 +101,8 @@ def fuse(
         with console.status("meshing (screened Poisson)"):
             meshed = mesh_point_cloud(result.points, result.normals, result.colors, mesh, mesh_options)
         console.print(f"[green]wrote[/] {meshed.path} ({meshed.num_vertices:,} vertices, "
-                      f"{meshed.num_triangles:,} triangles; {meshed.trimmed_vertices:,} low-density vertices trimmed)")
+                      f"{meshed.num_triangles:,} triangles; {meshed.trimmed_vertices:,} low-density vertices trimmed, "
+                      f"{meshed.stray_points:,} stray points far from the rest left out)")
 
 
 def _fuse_with_progress(workspace: Path, out: Path, options: FusionOptions) -> FusionResult:

@@ -3,7 +3,10 @@
 Poisson reconstruction closes the surface everywhere, also far from the data, where it
 invents a smooth "balloon". Each vertex comes with a density (how many points supported it);
 vertices below a low quantile of that density are removed, and so is anything outside the
-cloud's (slightly padded) bounding box. Vertex colours are interpolated from the points' colours.
+cloud's (slightly padded) bounding box. The solve's octree spans the cloud, so a few stray
+points far from the surface would make every cell coarser: points outside the box that holds
+all but the outermost few of each axis (padded) are left out first. Vertex colours are
+interpolated from the points' colours.
 """
 
 from __future__ import annotations
@@ -30,12 +33,16 @@ class MeshOptions:
     - ``density_quantile``: remove vertices whose density is below this quantile (0 keeps all).
     - ``voxel_size``: thin the cloud on this grid first (scene units; None: use every point).
     - ``crop``: remove vertices outside the cloud's bounding box padded by 2 % of its size.
+    - ``stray_share``: leave out the points outside the box from this quantile to 1 minus it on
+      each axis, padded by 5 % of its size (0 keeps every point). In a cloud without strays
+      the padding holds every point; far strays go, so they do not set the octree's extent.
     """
 
     depth: int = 9
     density_quantile: float = 0.02
     voxel_size: float | None = None
     crop: bool = True
+    stray_share: float = 0.001
 
     def validate(self) -> None:
         if not 1 <= self.depth <= 16:
@@ -44,6 +51,8 @@ class MeshOptions:
             raise InputError(f"--mesh-trim must be in [0, 1), got {self.density_quantile}")
         if self.voxel_size is not None and not self.voxel_size > 0:
             raise InputError(f"voxel size must be positive, got {self.voxel_size}")
+        if not 0.0 <= self.stray_share < 0.5:
+            raise InputError(f"the stray share must be in [0, 0.5), got {self.stray_share}")
 
 
 @dataclass
@@ -52,16 +61,32 @@ class MeshResult:
     num_vertices: int
     num_triangles: int
     trimmed_vertices: int
+    stray_points: int = 0
+
+
+def stray_mask(points: np.ndarray, share: float) -> np.ndarray:
+    """(N, 3) points -> (N,) bool, True for the points inside the box that spans the ``share`` to
+    ``1 - share`` quantiles of each axis, padded by 5 % of the box's largest side."""
+    if share == 0 or len(points) == 0:
+        return np.ones(len(points), dtype=bool)
+    low, high = np.quantile(points, [share, 1.0 - share], axis=0)
+    pad = 0.05 * float(np.max(high - low))
+    return np.all((points >= low - pad) & (points <= high + pad), axis=1)
 
 
 def poisson_mesh(points: np.ndarray, normals: np.ndarray, colors: np.ndarray | None = None,
-                 options: MeshOptions | None = None) -> tuple[o3d.geometry.TriangleMesh, int]:
+                 options: MeshOptions | None = None) -> tuple[o3d.geometry.TriangleMesh, int, int]:
     """Screened Poisson mesh of ``points`` (N, 3) with ``normals`` (N, 3) and optional ``colors``
-    (N, 3) uint8 -> (mesh with per-vertex colours when given, number of vertices trimmed)."""
+    (N, 3) uint8 -> (mesh with per-vertex colours when given, number of vertices trimmed, number
+    of stray points left out, see :func:`stray_mask`)."""
     import open3d as o3d
 
     options = options or MeshOptions()
     options.validate()
+    keep = stray_mask(np.asarray(points), options.stray_share)
+    if not keep.all():
+        points, normals = np.asarray(points)[keep], np.asarray(normals)[keep]
+        colors = None if colors is None else np.asarray(colors)[keep]
     if len(points) < 4:
         raise EmptyResultError(f"cannot mesh {len(points)} points (Poisson needs at least 4)")
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
@@ -84,7 +109,7 @@ def poisson_mesh(points: np.ndarray, normals: np.ndarray, colors: np.ndarray | N
     mesh.remove_degenerate_triangles()
     if len(mesh.triangles) == 0:
         raise EmptyResultError("Poisson reconstruction left no triangle after trimming; try a lower --mesh-trim")
-    return mesh, before - len(mesh.vertices)
+    return mesh, before - len(mesh.vertices), int((~keep).sum())
 
 
 def write_mesh(path: str | Path, mesh: o3d.geometry.TriangleMesh) -> None:
@@ -106,10 +131,10 @@ def mesh_point_cloud(points: np.ndarray, normals: np.ndarray, colors: np.ndarray
     out_path = Path(out_path)
     if out_path.suffix.lower() not in MESH_SUFFIXES:
         raise InputError(f"mesh format must be one of {', '.join(MESH_SUFFIXES)}", out_path)
-    mesh, trimmed = poisson_mesh(points, normals, colors, options)
+    mesh, trimmed, strays = poisson_mesh(points, normals, colors, options)
     write_mesh(out_path, mesh)
     return MeshResult(path=out_path, num_vertices=len(mesh.vertices), num_triangles=len(mesh.triangles),
-                      trimmed_vertices=trimmed)
+                      trimmed_vertices=trimmed, stray_points=strays)
 
 
 def mesh_from_ply(cloud_path: str | Path, out_path: str | Path, options: MeshOptions | None = None) -> MeshResult:
