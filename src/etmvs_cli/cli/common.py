@@ -131,12 +131,12 @@ def parse_per_stage(given: str | None, parse, option: str) -> tuple | None:
 NDEPTHS_OPT = typer.Option(
     None, "--ndepths",
     help="Depth hypotheses per cascade stage, coarsest first. Default: what the weights' card recommends "
-         "(the bundled weights: 16,8,4,4), else the authors' DTU setting 8,8,4,4.")
+         "(the bundled weights: 16,16,4,4), else the authors' DTU setting 8,8,4,4.")
 DEPTH_RATIOS_OPT = typer.Option(
     None, "--depth-ratios",
     help="Half-width of each refined search range in hypothesis intervals of the stage before it; value i sets "
-         "stage i+2's range (the authors' indexing, so the last value is unused). Default: the weights' card, "
-         "else 0.5,0.5,0.5,0.5.")
+         "stage i+2's range (the authors' indexing, so the last value is unused). Default: the weights' card "
+         "(the bundled weights: 0.75,0.5,0.5,0.5), else 0.5,0.5,0.5,0.5.")
 
 
 def progress_bar() -> Progress:
