@@ -26,6 +26,7 @@ from etmvs_cli.geometry.reprojection import (
 )
 from etmvs_cli.io.mvsnet import CamFile, PairEntry, write_cam, write_pair, write_pfm
 from etmvs_cli.io.ply import read_ply
+from etmvs_cli.preview import render_mesh
 
 # ----------------------------------------------------------------------------------------------
 # A hand-made workspace: a fronto-parallel plane at depth 2 seen by six cameras side by side.
@@ -286,6 +287,25 @@ def test_a_few_stray_points_do_not_coarsen_the_mesh(tmp_path):
     assert np.abs(vertices).max() < 1.1
     kept_all, _ = mesh(cloud, stray_share=0)  # the octree spans the strays: cells 30 times as large
     assert kept_all.stray_points == 0 and kept_all.num_vertices < 0.2 * clean.num_vertices
+
+
+def test_the_mesh_preview_of_a_sphere_is_its_shaded_disc():
+    """A unit sphere 5 away along the optical axis: its outline is a circle of radius
+    f r / sqrt(d^2 - r^2) pixels, lit fully where the surface faces the camera, dimly at the rim."""
+    sphere = o3d.geometry.TriangleMesh.create_sphere(radius=1.0, resolution=80)
+    focal, size = 200.0, 129
+    intrinsic = np.array([[focal, 0, size // 2], [0, focal, size // 2], [0, 0, 1]])
+    extrinsic = np.eye(4)
+    extrinsic[2, 3] = 5.0  # world to camera: the sphere's centre at depth 5
+    image = render_mesh(np.asarray(sphere.vertices), np.asarray(sphere.triangles), intrinsic, extrinsic, size, size)
+    assert image.shape == (size, size, 3) and image.dtype == np.uint8
+    outline = focal / np.sqrt(5.0 ** 2 - 1.0)
+    lit = image[..., 0] > 0
+    assert abs(lit.sum() - np.pi * outline ** 2) < 0.03 * np.pi * outline ** 2
+    assert image[size // 2, size // 2, 0] >= 250  # facing the camera
+    rim = image[size // 2, size // 2 + int(outline) - 1, 0]
+    assert 0 < rim < 120  # seen edge-on
+    assert image[0, 0].tolist() == [0, 0, 0]  # no surface there
 
 
 # --- bad input through the real command line ----------------------------------------------------

@@ -217,6 +217,8 @@ def test_reconstruct_the_example_end_to_end(sfm_workspace, weights, tmp_path):
     preview = cv2.imread(str(workspace / summary["outputs"]["cloud_preview"]))
     first_depth = read_pfm(sorted((workspace / "depth" / "depth_est").glob("*.pfm"))[0])
     assert preview.shape[:2] == first_depth.shape and preview.any()
+    mesh_preview = cv2.imread(str(workspace / summary["outputs"]["mesh_preview"]))
+    assert mesh_preview.shape[:2] == first_depth.shape and mesh_preview.any()
     assert len(list((workspace / "depth" / "depth_est").glob("*.pfm"))) == 8
     cloud_time = (workspace / "fused.ply").stat().st_mtime_ns
 

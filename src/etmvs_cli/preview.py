@@ -1,4 +1,5 @@
-"""Pictures for people: coloured depth and confidence previews, contact sheets."""
+"""Pictures for people: coloured depth and confidence previews, contact sheets, a cloud and a mesh
+seen from a camera."""
 
 from __future__ import annotations
 
@@ -121,3 +122,37 @@ def render_points(
             zbuffer[py[nearer], px[nearer]] = depth[nearer]
             image[py[nearer], px[nearer]] = color[nearer][:, ::-1]
     return image
+
+
+def render_mesh(
+    vertices: np.ndarray,
+    triangles: np.ndarray,
+    intrinsic: np.ndarray,
+    extrinsic: np.ndarray,
+    height: int,
+    width: int,
+) -> np.ndarray:
+    """Shade a triangle mesh as a camera sees it, in clay grey: (H, W, 3) uint8 BGR.
+
+    Each pixel's ray is cast against the mesh (open3d's ray casting on the CPU); a hit is lit by
+    a light at the camera, both faces alike (``40 + 215 |cos|`` of the angle between the ray and
+    the face normal), so the shape reads without the colours; a miss stays black.
+
+    Args:
+        vertices: (V, 3) world coordinates. triangles: (F, 3) vertex indices.
+        intrinsic: (3, 3) for an image of ``height x width``. extrinsic: (4, 4) world-to-camera.
+    """
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(vertices, np.float32)),
+                        o3d.core.Tensor(np.asarray(triangles, np.uint32)))
+    rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(
+        o3d.core.Tensor(np.asarray(intrinsic, np.float64)), o3d.core.Tensor(np.asarray(extrinsic, np.float64)),
+        width, height)
+    hits = scene.cast_rays(rays)
+    directions = rays.numpy()[..., 3:]
+    directions = directions / np.linalg.norm(directions, axis=-1, keepdims=True)
+    cosine = np.abs(np.einsum("hwc,hwc->hw", directions, hits["primitive_normals"].numpy()))
+    shade = np.where(np.isfinite(hits["t_hit"].numpy()), 40 + 215 * cosine, 0)
+    return np.repeat(np.round(shade).astype(np.uint8)[..., None], 3, axis=2)

@@ -134,6 +134,7 @@ class Workspace:
     mesh_path = property(lambda self: self.root / "mesh.ply")
     contact_sheet_path = property(lambda self: self.root / "contact_sheet.png")
     cloud_preview_path = property(lambda self: self.root / "cloud_preview.png")
+    mesh_preview_path = property(lambda self: self.root / "mesh_preview.png")
     summary_path = property(lambda self: self.root / "summary.json")
 
     def relative(self, path: Path) -> str:
@@ -157,7 +158,7 @@ class Workspace:
             "views": [self.scene_dir, self.trajectory_path],
             "depth": [self.depth_dir, self.contact_sheet_path],
             "fusion": [self.cloud_path, self.cloud_path.with_suffix(".stats.json"), self.cloud_preview_path],
-            "mesh": [self.mesh_path],
+            "mesh": [self.mesh_path, self.mesh_preview_path],
         }[stage]
 
     def load_summary(self) -> dict:
@@ -353,7 +354,10 @@ def _run_mesh(run: _Run) -> dict:
     details = {"vertices": int(result.num_vertices), "faces": int(result.num_triangles),
                "stray_points": int(result.stray_points)}
     run.summary["mesh"] = details
-    run.summary.setdefault("outputs", {})["mesh"] = run.ws.relative(run.ws.mesh_path)
+    outputs = run.summary.setdefault("outputs", {})
+    outputs["mesh"] = run.ws.relative(run.ws.mesh_path)
+    if write_mesh_preview(run.ws.depth_dir, run.ws.mesh_path, run.ws.mesh_preview_path):
+        outputs["mesh_preview"] = run.ws.relative(run.ws.mesh_preview_path)
     return details
 
 
@@ -362,7 +366,7 @@ _SUMMARY_KEYS = {"poses": ["images", "registered", "left_out", "sparse_points"],
                  "depth": ["flat_views", "adapt"], "fusion": ["points"], "mesh": ["mesh"]}
 _OUTPUT_KEYS = {"poses": [], "views": ["scene"], "depth": ["depth", "contact_sheet"],
                 "fusion": ["cloud", "cloud_preview"],
-                "mesh": ["mesh"]}
+                "mesh": ["mesh", "mesh_preview"]}
 
 _STAGE_FUNCTIONS: dict[str, Callable[[_Run], dict]] = {
     "poses": _run_poses, "views": _run_views, "depth": _run_depth, "fusion": _run_fusion, "mesh": _run_mesh,
@@ -383,21 +387,49 @@ def write_contact_sheet(preview_dir: Path, out_path: Path, limit: int = CONTACT_
     return out_path
 
 
+def _first_camera(depth_dir: Path):
+    """The first view's camera and depth-map size, ``(CamFile, height, width)``; None without maps."""
+    import numpy as np
+
+    from etmvs_cli.io.mvsnet import read_cam, read_pfm
+
+    cams = sorted((depth_dir / "cams").glob("*_cam.txt"))
+    depths = sorted((depth_dir / "depth_est").glob("*.pfm"))
+    if not cams or not depths:
+        return None
+    height, width = read_pfm(depths[0]).shape
+    return read_cam(cams[0], dtype=np.float64), height, width
+
+
 def write_cloud_preview(depth_dir: Path, points, colors, out_path: Path) -> Path | None:
     """The fused cloud seen from the first view's camera, as a PNG (``None`` if nothing to show)."""
     import numpy as np
 
-    from etmvs_cli.io.mvsnet import read_cam, read_pfm
     from etmvs_cli.preview import render_points, write_image
 
-    cams = sorted((depth_dir / "cams").glob("*_cam.txt"))
-    depths = sorted((depth_dir / "depth_est").glob("*.pfm"))
-    if not cams or not depths or len(points) == 0:
+    first = _first_camera(depth_dir)
+    if first is None or len(points) == 0:
         return None
-    height, width = read_pfm(depths[0]).shape
-    cam = read_cam(cams[0], dtype=np.float64)
+    cam, height, width = first
     write_image(out_path, render_points(np.asarray(points), np.asarray(colors), cam.intrinsic, cam.extrinsic,
                                         height, width))
+    return out_path
+
+
+def write_mesh_preview(depth_dir: Path, mesh_path: Path, out_path: Path) -> Path | None:
+    """The mesh seen from the first view's camera, shaded grey, as a PNG (``None`` if nothing to show)."""
+    import numpy as np
+    import open3d as o3d
+
+    from etmvs_cli.preview import render_mesh, write_image
+
+    first = _first_camera(depth_dir)
+    mesh = o3d.io.read_triangle_mesh(str(mesh_path))
+    if first is None or len(mesh.triangles) == 0:
+        return None
+    cam, height, width = first
+    write_image(out_path, render_mesh(np.asarray(mesh.vertices), np.asarray(mesh.triangles), cam.intrinsic,
+                                      cam.extrinsic, height, width))
     return out_path
 
 

@@ -85,7 +85,7 @@ def print_summary(summary: dict, workspace: Path) -> None:
 
         flat = {int(view): share for view, share in summary["flat_views"].items()}
         console.print(f"  [yellow]warning[/]: {describe_flat_views(flat)}")
-    for key in ("cloud", "mesh", "contact_sheet", "cloud_preview", "scene"):
+    for key in ("cloud", "mesh", "contact_sheet", "cloud_preview", "mesh_preview", "scene"):
         path = summary.get("outputs", {}).get(key)
         if path:
             console.print(f"  {key:13s} {workspace / path}")
