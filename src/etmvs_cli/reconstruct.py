@@ -356,7 +356,7 @@ def _run_mesh(run: _Run) -> dict:
     run.summary["mesh"] = details
     outputs = run.summary.setdefault("outputs", {})
     outputs["mesh"] = run.ws.relative(run.ws.mesh_path)
-    if write_mesh_preview(run.ws.depth_dir, run.ws.mesh_path, run.ws.mesh_preview_path):
+    if write_mesh_preview(run.ws.depth_dir, result.mesh.vertices, result.mesh.triangles, run.ws.mesh_preview_path):
         outputs["mesh_preview"] = run.ws.relative(run.ws.mesh_preview_path)
     return details
 
@@ -416,20 +416,18 @@ def write_cloud_preview(depth_dir: Path, points, colors, out_path: Path) -> Path
     return out_path
 
 
-def write_mesh_preview(depth_dir: Path, mesh_path: Path, out_path: Path) -> Path | None:
+def write_mesh_preview(depth_dir: Path, vertices, triangles, out_path: Path) -> Path | None:
     """The mesh seen from the first view's camera, shaded grey, as a PNG (``None`` if nothing to show)."""
     import numpy as np
-    import open3d as o3d
 
     from etmvs_cli.preview import render_mesh, write_image
 
     first = _first_camera(depth_dir)
-    mesh = o3d.io.read_triangle_mesh(str(mesh_path))
-    if first is None or len(mesh.triangles) == 0:
+    if first is None or len(triangles) == 0:
         return None
     cam, height, width = first
-    write_image(out_path, render_mesh(np.asarray(mesh.vertices), np.asarray(mesh.triangles), cam.intrinsic,
-                                      cam.extrinsic, height, width))
+    write_image(out_path, render_mesh(np.asarray(vertices), np.asarray(triangles), cam.intrinsic, cam.extrinsic,
+                                      height, width))
     return out_path
 
 

@@ -11,7 +11,7 @@ interpolated from the points' colours.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -62,6 +62,8 @@ class MeshResult:
     num_triangles: int
     trimmed_vertices: int
     stray_points: int = 0
+    #: the mesh written, for a caller that goes on with it (a preview) without reading it back
+    mesh: o3d.geometry.TriangleMesh | None = field(default=None, repr=False)
 
 
 def stray_mask(points: np.ndarray, share: float) -> np.ndarray:
@@ -83,9 +85,10 @@ def poisson_mesh(points: np.ndarray, normals: np.ndarray, colors: np.ndarray | N
 
     options = options or MeshOptions()
     options.validate()
-    keep = stray_mask(np.asarray(points), options.stray_share)
+    points = np.asarray(points)
+    keep = stray_mask(points, options.stray_share)
     if not keep.all():
-        points, normals = np.asarray(points)[keep], np.asarray(normals)[keep]
+        points, normals = points[keep], np.asarray(normals)[keep]
         colors = None if colors is None else np.asarray(colors)[keep]
     if len(points) < 4:
         raise EmptyResultError(f"cannot mesh {len(points)} points (Poisson needs at least 4)")
@@ -134,7 +137,7 @@ def mesh_point_cloud(points: np.ndarray, normals: np.ndarray, colors: np.ndarray
     mesh, trimmed, strays = poisson_mesh(points, normals, colors, options)
     write_mesh(out_path, mesh)
     return MeshResult(path=out_path, num_vertices=len(mesh.vertices), num_triangles=len(mesh.triangles),
-                      trimmed_vertices=trimmed, stray_points=strays)
+                      trimmed_vertices=trimmed, stray_points=strays, mesh=mesh)
 
 
 def mesh_from_ply(cloud_path: str | Path, out_path: str | Path, options: MeshOptions | None = None) -> MeshResult:
