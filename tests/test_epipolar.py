@@ -128,32 +128,32 @@ def _stage1_camera(cam, image_width, image_height, width, height):
     return camera
 
 
-def test_relative_pose_reproduces_the_fixture_poses_bit_for_bit(fixtures_dir, epipolar_cases):
-    # The real-pair cases at 108 x 144 are dino views resized to 1152 x 864; every one of them must
-    # be the exact relative pose of some ordered view pair of the scene.
+def test_relative_pose_reproduces_the_fixture_poses(fixtures_dir, epipolar_cases):
+    """The real-pair cases at 108 x 144 are dino views resized to 1152 x 864; every one of them
+    must be the relative pose of some ordered view pair of the scene, to float64 round-off.
+
+    Bit for bit where the BLAS rounds as the reference's machine did (an AVX-512 build of
+    OpenBLAS gives every one of the 48; others round the 4 x 4 inverse differently in the last
+    bit). Forming P in float64 instead of float32 is off by far more than round-off for every
+    pair, so the test tells the reference's precision from the other one on any machine."""
     cams_dir = fixtures_dir / "scene_dino" / "cams"
     cams = [read_cam(path) for path in sorted(cams_dir.glob("*_cam.txt"))]
     cameras = [_stage1_camera(cam, 640, 480, 1152, 864) for cam in cams]
-    poses = {}
-    for ref in range(len(cameras)):
-        for src in range(len(cameras)):
-            if ref != src:
-                rot, trans = relative_pose(cameras[ref], cameras[src])
-                poses[(ref, src)] = np.concatenate([rot.ravel(), trans]).tobytes()
+    pairs = [(ref, src) for ref in range(len(cameras)) for src in range(len(cameras)) if ref != src]
+    poses = np.stack([np.concatenate([m.ravel() for m in relative_pose(cameras[ref], cameras[src])])
+                      for ref, src in pairs])
     real_cases = [i for i in range(144) if tuple(epipolar_cases[f"c{i}_hw"]) == (108, 144)]
     assert len(real_cases) == 48
-    pair_of_pose = {pose_bytes: pair for pair, pose_bytes in poses.items()}
-    matched = []
     for i in real_cases:
         wanted = np.concatenate([epipolar_cases[f"c{i}_rot"].ravel(), epipolar_cases[f"c{i}_trans"]])
-        matched.append(pair_of_pose.get(wanted.tobytes()))
-    assert None not in matched
-    # Forming P in float64 instead gives other bits for every one of those pairs.
-    for ref, src in matched:
+        error = np.abs(poses - wanted).max(axis=1) / np.abs(wanted).max()
+        closest = int(error.argmin())
+        assert error[closest] < 1e-14, (i, error[closest])
+        ref, src = pairs[closest]
         p_ref, p_src = np.eye(4), np.eye(4)
         for full, camera in ((p_ref, cameras[ref]), (p_src, cameras[src])):
             camera = camera.astype(np.float64)
             full[:3, :4] = camera[1, :3, :3] @ camera[0, :3, :4]
         relative = p_src @ np.linalg.inv(p_ref)
-        float64_bytes = np.concatenate([relative[:3, :3].ravel(), relative[:3, 3]]).tobytes()
-        assert float64_bytes != poses[(ref, src)]
+        float64_pose = np.concatenate([relative[:3, :3].ravel(), relative[:3, 3]])
+        assert np.abs(float64_pose - wanted).max() / np.abs(wanted).max() > 1e-11
