@@ -70,7 +70,18 @@ def read_any(path: Path) -> None:
         torch.load(path, weights_only=True)
     elif suffix == ".log":
         read_log(path)
-    elif name == ".etmvs.lock" or suffix == ".txt":
+    elif suffix == ".glb":
+        from etmvs_cli.surface.export import read_glb_json
+
+        document = read_glb_json(path)
+        assert sum(view["byteLength"] for view in document["bufferViews"]) <= path.stat().st_size, path
+    elif suffix == ".obj":
+        import trimesh
+
+        assert len(trimesh.load(path, process=False).faces) > 0, path
+    elif suffix == ".html":
+        assert path.read_text().rstrip().endswith("</html>"), path
+    elif name == ".etmvs.lock" or suffix in (".txt", ".mtl"):
         path.read_bytes()
     else:
         raise AssertionError(f"no reader for {path}")

@@ -200,7 +200,7 @@ def test_reconstruct_the_example_end_to_end(sfm_workspace, weights, tmp_path):
     first_times = [p.stat().st_mtime_ns for p in first_maps]
 
     args = ["reconstruct", EXAMPLE, "--workspace", workspace, "--weights", weights, "--max-width", "192",
-            "--max-height", "128", "--num-views", "3", "--device", "cpu"]
+            "--max-height", "128", "--num-views", "3", "--device", "cpu", "--texture-size", "512"]
     result = run_cli(*args)
     assert result.exit_code == 0, result.output
     assert [p.stat().st_mtime_ns for p in first_maps] == first_times  # resumed, not redone
@@ -209,7 +209,7 @@ def test_reconstruct_the_example_end_to_end(sfm_workspace, weights, tmp_path):
     assert summary["stages"]["depth"]["details"]["views_written"] == 5
     assert summary["weights"] == {"name": None, "fusion_conf": None, "fusion_rule": None,  # the authors' weights have no card
                                   "hypotheses": {"ndepths": [8, 8, 4, 4], "depth_ratios": [0.5, 0.5, 0.5, 0.5]}}
-    assert set(summary["seconds"]) == {"poses", "views", "depth", "fusion", "mesh"}
+    assert set(summary["seconds"]) == {"poses", "views", "depth", "fusion", "mesh", "model"}
     cloud = read_ply(workspace / summary["outputs"]["cloud"])
     assert summary["points"] == len(cloud["points"]) > 100
     assert (workspace / summary["outputs"]["mesh"]).is_file() and summary["mesh"]["faces"] > 0
@@ -222,8 +222,13 @@ def test_reconstruct_the_example_end_to_end(sfm_workspace, weights, tmp_path):
     assert len(list((workspace / "depth" / "depth_est").glob("*.pfm"))) == 8
     cloud_time = (workspace / "fused.ply").stat().st_mtime_ns
 
+    assert summary["model"]["faces"] == summary["mesh"]["faces"]  # below the default face budget
+    assert summary["mesh"]["clean"]["faces_after"] == summary["mesh"]["faces"]
+    for key in ("model_glb", "model_obj", "model_texture", "report"):
+        assert (workspace / summary["outputs"][key]).is_file(), key
+
     again = run_cli(*args)
-    assert again.exit_code == 0 and again.output.count("done earlier") == 5, again.output
+    assert again.exit_code == 0 and again.output.count("done earlier") == 6, again.output
     assert (workspace / "fused.ply").stat().st_mtime_ns == cloud_time
 
     redo = run_cli(*args, "--from", "fusion", "--conf", "0.3")

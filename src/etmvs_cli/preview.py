@@ -142,17 +142,9 @@ def render_mesh(
         vertices: (V, 3) world coordinates. triangles: (F, 3) vertex indices.
         intrinsic: (3, 3) for an image of ``height x width``. extrinsic: (4, 4) world-to-camera.
     """
-    import open3d as o3d
+    from etmvs_cli.surface.raycast import MeshRaycaster
 
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.asarray(vertices, np.float32)),
-                        o3d.core.Tensor(np.asarray(triangles, np.uint32)))
-    rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(
-        o3d.core.Tensor(np.asarray(intrinsic, np.float64)), o3d.core.Tensor(np.asarray(extrinsic, np.float64)),
-        width, height)
-    hits = scene.cast_rays(rays)
-    directions = rays.numpy()[..., 3:]
-    directions = directions / np.linalg.norm(directions, axis=-1, keepdims=True)
-    cosine = np.abs(np.einsum("hwc,hwc->hw", directions, hits["primitive_normals"].numpy()))
-    shade = np.where(np.isfinite(hits["t_hit"].numpy()), 40 + 215 * cosine, 0)
+    hits = MeshRaycaster(vertices, triangles).pixels(intrinsic, extrinsic, height, width)
+    cosine = np.abs(np.einsum("hwc,hwc->hw", hits.direction, hits.normal))
+    shade = np.where(hits.covered, 40 + 215 * cosine, 0)
     return np.repeat(np.round(shade).astype(np.uint8)[..., None], 3, axis=2)

@@ -2,7 +2,8 @@
 
 Stages, in order: ``poses`` (structure from motion, or poses imported by ``etmvs import``),
 ``views`` (view selection and depth ranges, the MVSNet-layout scene), ``depth`` (ET-MVSNet depth
-maps), ``fusion`` (one coloured point cloud) and ``mesh`` (Poisson surface). Workspace layout::
+maps), ``fusion`` (one coloured point cloud), ``mesh`` (Poisson surface, cleaned) and ``model``
+(the mesh decimated and textured from the photos). Workspace layout::
 
     WS/summary.json          what was found and made, seconds per stage, the state of each stage
     WS/sfm/                  the structure-from-motion run (see :mod:`etmvs_cli.poses.sfm`)
@@ -12,16 +13,19 @@ maps), ``fusion`` (one coloured point cloud) and ``mesh`` (Poisson surface). Wor
     WS/depth/                depth_est/, confidence/, cams/, images/, preview/, pair.txt
     WS/fused.ply             the fused cloud (and fused.stats.json)
     WS/mesh.ply              the mesh
+    WS/model/                model.obj + model.mtl + model.png, model.glb (textured, decimated)
     WS/contact_sheet.png     the depth previews side by side
+    WS/report.html           one page: the summary, the pictures and the model in a 3D view
 
 A stage that finished is skipped by the next run (its outputs must still be there); an
 interrupted depth stage resumes at the first view without outputs. ``from_stage`` redoes a stage
 and every stage after it. A stage that fails leaves the stages before it done and itself marked
-``failed`` in ``summary.json``.
+``failed`` in ``summary.json``. Every run ends by writing ``report.html`` anew.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import shutil
 import time
@@ -37,7 +41,7 @@ from etmvs_cli.poses.options import SfmOptions
 from etmvs_cli.poses.scene_writer import SceneOptions
 from etmvs_cli.run import ClusterOptions
 
-STAGES = ("poses", "views", "depth", "fusion", "mesh")
+STAGES = ("poses", "views", "depth", "fusion", "mesh", "model")
 SUMMARY_VERSION = 1
 #: The contact sheet shows at most this many depth previews, evenly spread over the views.
 CONTACT_SHEET_VIEWS = 24
@@ -82,13 +86,43 @@ class FusionStageOptions:
 
 @dataclass
 class MeshStageOptions:
-    """The mesh stage: on or off, and the Poisson octree depth (``None``: the mesher's default)."""
+    """The mesh stage: on or off, the Poisson octree depth (``None``: the mesher's default) and
+    the clean-up (:class:`etmvs_cli.surface.clean.CleanOptions`)."""
 
     enabled: bool = True
     depth: int | None = None
+    far_spacings: float = 4.0
+    min_piece_share: float = 0.01
+
+    def mesher_options(self):
+        from etmvs_cli.fusion.mesh import MeshOptions
+
+        depth = {} if self.depth is None else {"depth": self.depth}
+        return MeshOptions(**depth, far_spacings=self.far_spacings, min_piece_share=self.min_piece_share)
 
     def settings(self) -> dict:
-        return {"depth": self.depth}
+        return {"depth": self.depth, "far_spacings": self.far_spacings, "min_piece_share": self.min_piece_share}
+
+
+@dataclass
+class ModelStageOptions:
+    """The model stage: on or off, the face budget, the texture's size and the photos blended
+    per face (:class:`etmvs_cli.surface.texture.TextureOptions`)."""
+
+    enabled: bool = True
+    faces: int = 200_000
+    texture_size: int = 4096
+    texture_views: int = 4
+
+    def model_options(self):
+        from etmvs_cli.surface.model import ModelOptions
+        from etmvs_cli.surface.texture import TextureOptions
+
+        return ModelOptions(faces=self.faces, texture=TextureOptions(size=self.texture_size,
+                                                                     blend_views=self.texture_views))
+
+    def settings(self) -> dict:
+        return {"faces": self.faces, "texture_size": self.texture_size, "texture_views": self.texture_views}
 
 
 @dataclass
@@ -98,6 +132,7 @@ class PipelineOptions:
     depth: DepthStageOptions = field(default_factory=DepthStageOptions)
     fusion: FusionStageOptions = field(default_factory=FusionStageOptions)
     mesh: MeshStageOptions = field(default_factory=MeshStageOptions)
+    model: ModelStageOptions = field(default_factory=ModelStageOptions)
 
 
 class Progress:
@@ -135,6 +170,10 @@ class Workspace:
     contact_sheet_path = property(lambda self: self.root / "contact_sheet.png")
     cloud_preview_path = property(lambda self: self.root / "cloud_preview.png")
     mesh_preview_path = property(lambda self: self.root / "mesh_preview.png")
+    model_dir = property(lambda self: self.root / "model")
+    model_glb_path = property(lambda self: self.root / "model" / "model.glb")
+    model_obj_path = property(lambda self: self.root / "model" / "model.obj")
+    report_path = property(lambda self: self.root / "report.html")
     summary_path = property(lambda self: self.root / "summary.json")
 
     def relative(self, path: Path) -> str:
@@ -149,6 +188,7 @@ class Workspace:
             "depth": [self.depth_dir / "pair.txt"],
             "fusion": [self.cloud_path],
             "mesh": [self.mesh_path],
+            "model": [self.model_glb_path, self.model_obj_path],
         }[stage]
 
     def stage_folders(self, stage: str) -> list[Path]:
@@ -159,6 +199,7 @@ class Workspace:
             "depth": [self.depth_dir, self.contact_sheet_path],
             "fusion": [self.cloud_path, self.cloud_path.with_suffix(".stats.json"), self.cloud_preview_path],
             "mesh": [self.mesh_path, self.mesh_preview_path],
+            "model": [self.model_dir],
         }[stage]
 
     def load_summary(self) -> dict:
@@ -175,7 +216,7 @@ class Workspace:
     def save_summary(self, summary: dict) -> None:
         """Write ``summary.json`` atomically, the headline entries first and ``stages`` last."""
         first = ["version", "images", "registered", "left_out", "sparse_points", "views", "points", "mesh",
-                 "outputs", "seconds"]
+                 "model", "outputs", "seconds"]
         ordered = {k: summary[k] for k in first if k in summary}
         ordered.update((k, v) for k, v in summary.items() if k not in ordered and k != "stages")
         ordered["stages"] = summary.get("stages", {})
@@ -228,7 +269,9 @@ def _stage_settings(run: _Run, stage: str) -> dict:
         return options.depth.settings()
     if stage == "fusion":
         return options.fusion.settings()
-    return options.mesh.settings()
+    if stage == "mesh":
+        return options.mesh.settings()
+    return options.model.settings()
 
 
 # --- the stages -------------------------------------------------------------------------------
@@ -345,14 +388,13 @@ def _run_fusion(run: _Run) -> dict:
 
 
 def _run_mesh(run: _Run) -> dict:
-    from etmvs_cli.fusion.mesh import MeshOptions, mesh_from_ply
+    from etmvs_cli.fusion.mesh import mesh_from_ply
 
     run.progress.begin("mesh", 1)
-    options = MeshOptions() if run.options.mesh.depth is None else MeshOptions(depth=run.options.mesh.depth)
-    result = mesh_from_ply(run.ws.cloud_path, run.ws.mesh_path, options)
+    result = mesh_from_ply(run.ws.cloud_path, run.ws.mesh_path, run.options.mesh.mesher_options())
     run.progress.update("mesh", done=1, total=1)
     details = {"vertices": int(result.num_vertices), "faces": int(result.num_triangles),
-               "stray_points": int(result.stray_points)}
+               "stray_points": int(result.stray_points), "clean": result.clean}
     run.summary["mesh"] = details
     outputs = run.summary.setdefault("outputs", {})
     outputs["mesh"] = run.ws.relative(run.ws.mesh_path)
@@ -361,15 +403,30 @@ def _run_mesh(run: _Run) -> dict:
     return details
 
 
+def _run_model(run: _Run) -> dict:
+    from etmvs_cli.surface.model import build_model
+
+    run.progress.begin("model", None)
+    result = build_model(run.ws.mesh_path, run.ws.scene_dir, run.ws.model_dir, run.options.model.model_options(),
+                         progress=lambda done, total: run.progress.update("model", done=done, total=total,
+                                                                          note="choosing photos"))
+    run.summary["model"] = result.details
+    run.summary.setdefault("outputs", {}).update(
+        model_glb=run.ws.relative(result.paths["glb"]), model_obj=run.ws.relative(result.paths["obj"]),
+        model_texture=run.ws.relative(result.paths["texture"]))
+    return result.details
+
+
 #: Top-level summary entries and ``outputs`` entries each stage writes (dropped when it is redone).
 _SUMMARY_KEYS = {"poses": ["images", "registered", "left_out", "sparse_points"], "views": ["views"],
-                 "depth": ["flat_views", "adapt"], "fusion": ["points"], "mesh": ["mesh"]}
+                 "depth": ["flat_views", "adapt"], "fusion": ["points"], "mesh": ["mesh"], "model": ["model"]}
 _OUTPUT_KEYS = {"poses": [], "views": ["scene"], "depth": ["depth", "contact_sheet"],
                 "fusion": ["cloud", "cloud_preview"],
-                "mesh": ["mesh", "mesh_preview"]}
+                "mesh": ["mesh", "mesh_preview"], "model": ["model_glb", "model_obj", "model_texture"]}
 
 _STAGE_FUNCTIONS: dict[str, Callable[[_Run], dict]] = {
     "poses": _run_poses, "views": _run_views, "depth": _run_depth, "fusion": _run_fusion, "mesh": _run_mesh,
+    "model": _run_model,
 }
 
 
@@ -438,7 +495,7 @@ def run_pipeline(
     workspace: str | Path,
     images_dir: str | Path | None,
     options: PipelineOptions | None = None,
-    last_stage: str = "mesh",
+    last_stage: str = "model",
     from_stage: str | None = None,
     progress: Progress | None = None,
 ) -> dict:
@@ -447,7 +504,8 @@ def run_pipeline(
     ``images_dir``: the photos (only needed while the poses stage has to run). Finished stages
     are skipped unless ``from_stage`` names them or an earlier stage. Raises the library's
     typed errors; the summary then records the failed stage. A second run on the same
-    workspace stops at once (:func:`etmvs_cli.io.lock.folder_lock`).
+    workspace stops at once (:func:`etmvs_cli.io.lock.folder_lock`). Each run that gets past
+    the checks ends by writing ``report.html``, also when a stage fails.
     """
     with folder_lock(Workspace(workspace).root, "etmvs reconstruct"):
         return _run_pipeline_locked(workspace, images_dir, options, last_stage, from_stage, progress)
@@ -460,6 +518,8 @@ def _run_pipeline_locked(workspace, images_dir, options, last_stage, from_stage,
         raise InputError(f"unknown stage {last_stage!r}; stages are {', '.join(STAGES)}")
     if from_stage is not None and from_stage not in STAGES:
         raise InputError(f"--from must be one of {', '.join(STAGES)}, got {from_stage!r}")
+    if last_stage == "model" and not (options.model.enabled and options.mesh.enabled):
+        last_stage = "mesh"
     if last_stage == "mesh" and not options.mesh.enabled:
         last_stage = "fusion"
     ws = Workspace(workspace)
@@ -472,6 +532,30 @@ def _run_pipeline_locked(workspace, images_dir, options, last_stage, from_stage,
     _validate_before_running(run, stages, from_stage)
 
     first_to_run = _first_stage_to_run(run, stages, from_stage)
+    try:
+        _run_stages(run, stages, first_to_run, from_stage)
+    except BaseException:
+        _finish_summary(summary)
+        run.save()
+        with contextlib.suppress(Exception):  # the stage's own error is the one to report
+            _write_report(run)
+        raise
+    _finish_summary(summary)
+    run.save()
+    _write_report(run)
+    return summary
+
+
+def _write_report(run: _Run) -> None:
+    from etmvs_cli.report import write_report
+
+    write_report(run.ws.root, run.summary)
+    run.summary.setdefault("outputs", {})["report"] = run.ws.relative(run.ws.report_path)
+    run.save()
+
+
+def _run_stages(run: _Run, stages: list[str], first_to_run: str | None, from_stage: str | None) -> None:
+    summary, progress = run.summary, run.progress
     for stage in stages:
         if first_to_run is None or STAGES.index(stage) < STAGES.index(first_to_run):
             record = summary["stages"].get(stage, {})
@@ -482,9 +566,6 @@ def _run_pipeline_locked(workspace, images_dir, options, last_stage, from_stage,
             progress.end(stage, "skipped")
             continue
         _execute(run, stage, resume=(stage == first_to_run and from_stage is None))
-    _finish_summary(summary)
-    run.save()
-    return summary
 
 
 def _finish_summary(summary: dict) -> None:
@@ -541,10 +622,15 @@ def _validate_before_running(run: _Run, stages: list[str], from_stage: str | Non
 
         fusion = run.options.fusion
         FusionOptions(method=fusion.method, conf=fusion.conf, device=fusion.device).validate()
-    if "mesh" in stages and run.options.mesh.depth is not None:
-        from etmvs_cli.fusion.mesh import MeshOptions
-
-        MeshOptions(depth=run.options.mesh.depth).validate()
+    if "mesh" in stages:
+        run.options.mesh.mesher_options().validate()
+    if "model" in stages:
+        run.options.model.model_options().validate()
+    if from_stage is not None:
+        for earlier in STAGES[: STAGES.index(from_stage)]:
+            if not stage_is_done(run.ws, run.summary, earlier):
+                raise InputError(f"--from {from_stage} needs the {earlier} stage done first; "
+                                 f"run without --from (or --from {earlier})", run.ws.root)
 
 
 def _first_stage_to_run(run: _Run, stages: list[str], from_stage: str | None) -> str | None:

@@ -139,6 +139,21 @@ DEPTH_RATIOS_OPT = typer.Option(
          "(the bundled weights: 0.75,0.5,0.5,0.5), else 0.5,0.5,0.5,0.5.")
 
 
+MESH_FAR_OPT = typer.Option(
+    4.0, "--mesh-far", help="Remove mesh faces farther than this many median point spacings from every fused point: "
+                            "the sky and background bubbles Poisson invents (0: keep them).")
+MESH_MIN_PIECE_OPT = typer.Option(
+    0.01, "--mesh-min-piece", help="Remove disconnected mesh pieces with fewer faces than this share of the largest "
+                                   "piece (0: keep them).")
+
+
+def describe_clean(clean: dict) -> str:
+    """What the mesh clean-up removed, in one line."""
+    return (f"{clean['far_faces']:,} faces far from every point and {clean['small_piece_faces']:,} in small pieces "
+            f"removed; area far from the points {clean['far_area_share_before']:.1%} -> "
+            f"{clean['far_area_share_after']:.1%}")
+
+
 def progress_bar() -> Progress:
     """A rich progress bar on stderr with count, elapsed and remaining time."""
     return Progress(

@@ -9,7 +9,15 @@ import typer
 
 from etmvs_cli.cli.app import app
 from etmvs_cli.cli.cluster import CLUSTER_OPT, RAY_ACTORS_OPT, RAY_ADDRESS_OPT, RAY_CPUS_OPT, cluster_options
-from etmvs_cli.cli.common import console, parse_int_list, progress_bar, reports_errors
+from etmvs_cli.cli.common import (
+    MESH_FAR_OPT,
+    MESH_MIN_PIECE_OPT,
+    console,
+    describe_clean,
+    parse_int_list,
+    progress_bar,
+    reports_errors,
+)
 from etmvs_cli.errors import InputError
 
 if TYPE_CHECKING:  # the fusion stack (torch, open3d) is imported when the command runs
@@ -61,6 +69,8 @@ def fuse(
     mesh_depth: Annotated[int, typer.Option("--mesh-depth", help="Octree depth of the Poisson solve.")] = 9,
     mesh_trim: Annotated[float, typer.Option(
         "--mesh-trim", help="Drop mesh vertices whose Poisson density is below this quantile.")] = 0.02,
+    mesh_far: float = MESH_FAR_OPT,
+    mesh_min_piece: float = MESH_MIN_PIECE_OPT,
     save_masks: Annotated[bool, typer.Option(
         "--save-masks", help="Write photometric / geometric / final mask PNGs per view to <out stem>_masks/.")] = False,
     cluster: str = CLUSTER_OPT,
@@ -80,7 +90,8 @@ def fuse(
         raise InputError(f"mesh format must be one of {', '.join(MESH_SUFFIXES)}", mesh)
     if mesh is not None and normals == "none":
         raise InputError("--mesh needs normals; drop --normals none")
-    mesh_options = MeshOptions(depth=mesh_depth, density_quantile=mesh_trim)
+    mesh_options = MeshOptions(depth=mesh_depth, density_quantile=mesh_trim, far_spacings=mesh_far,
+                               min_piece_share=mesh_min_piece)
     mesh_options.validate()
     settings = preset_settings(preset, scene or workspace.resolve().name)
     given = {"conf": conf} if conf is not None else {}
@@ -103,6 +114,7 @@ def fuse(
         console.print(f"[green]wrote[/] {meshed.path} ({meshed.num_vertices:,} vertices, "
                       f"{meshed.num_triangles:,} triangles; {meshed.trimmed_vertices:,} low-density vertices trimmed, "
                       f"{meshed.stray_points:,} stray points far from the rest left out)")
+        console.print(f"  mesh clean-up: {describe_clean(meshed.clean)}")
 
 
 def _fuse_with_progress(workspace: Path, out: Path, options: FusionOptions) -> FusionResult:

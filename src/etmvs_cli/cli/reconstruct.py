@@ -10,8 +10,11 @@ from etmvs_cli.cli.app import app
 from etmvs_cli.cli.cluster import CLUSTER_OPT, RAY_ACTORS_OPT, RAY_ADDRESS_OPT, RAY_CPUS_OPT, cluster_options
 from etmvs_cli.cli.common import (
     DEPTH_RATIOS_OPT,
+    MESH_FAR_OPT,
+    MESH_MIN_PIECE_OPT,
     NDEPTHS_OPT,
     console,
+    describe_clean,
     fail,
     parse_float_list,
     parse_int_list,
@@ -79,13 +82,19 @@ def print_summary(summary: dict, workspace: Path) -> None:
         parts.append(f"{summary['points']:,} points")
     if summary.get("mesh"):
         parts.append(f"mesh of {summary['mesh'].get('faces', 0):,} triangles")
+    if summary.get("model"):
+        parts.append(f"textured model of {summary['model'].get('faces', 0):,}")
     console.print(f"[green]done[/]: {', '.join(parts)}")
     if summary.get("flat_views"):
         from etmvs_cli.diagnostics import describe_flat_views
 
         flat = {int(view): share for view, share in summary["flat_views"].items()}
         console.print(f"  [yellow]warning[/]: {describe_flat_views(flat)}")
-    for key in ("cloud", "mesh", "contact_sheet", "cloud_preview", "mesh_preview", "scene"):
+    clean = (summary.get("mesh") or {}).get("clean")
+    if clean:
+        console.print(f"  mesh clean-up: {describe_clean(clean)}")
+    for key in ("cloud", "mesh", "model_glb", "model_obj", "contact_sheet", "cloud_preview", "mesh_preview",
+                "scene", "report"):
         path = summary.get("outputs", {}).get(key)
         if path:
             console.print(f"  {key:13s} {workspace / path}")
@@ -151,6 +160,12 @@ def reconstruct(
     adapt: float = typer.Option(0.0, "--adapt", help="Before the depth maps, fine-tune a copy of the weights on the scene's own views for at most this many minutes (self-supervised, held by the depth loss on a few synthetic scenes textured with its photos); the copy is kept as WS/depth/adapted.ckpt and reported in summary.json. 0: no adaptation."),
     mesh: bool = typer.Option(True, "--mesh/--no-mesh", help="Mesh the fused cloud (Poisson) as the last stage."),
     mesh_depth: int = typer.Option(None, "--mesh-depth", help="Poisson octree depth (default: the mesher's)."),
+    mesh_far: float = MESH_FAR_OPT,
+    mesh_min_piece: float = MESH_MIN_PIECE_OPT,
+    texture: bool = typer.Option(True, "--texture/--no-texture", help="Make the textured model (WS/model/model.obj + .mtl + .png and model.glb) as the last stage."),
+    faces: int = typer.Option(200_000, "--faces", help="Faces of the textured model at most (quadric decimation of the mesh; mesh.ply keeps every face)."),
+    texture_size: int = typer.Option(4096, "--texture-size", help="Side of the model's square texture in pixels, a power of two from 256 to 16384."),
+    texture_views: int = typer.Option(4, "--texture-views", help="Photos each face's texture is blended from, the best first (1: its best photo alone, the sharpest, with the most visible seams and the lowest scores on photos held back; see docs/textured_model.md)."),
     from_stage: str = FROM_OPT,
     max_image_size: int = MAX_IMAGE_SIZE_OPT,
     max_features: int = MAX_FEATURES_OPT,
@@ -172,14 +187,16 @@ def reconstruct(
     ray_actors: int = RAY_ACTORS_OPT,
     ray_cpus: int = RAY_CPUS_OPT,
 ) -> None:
-    """Photos to a point cloud and a mesh: poses, views, depth, fusion, mesh.
+    """Photos to a point cloud, a mesh and a textured model: poses, views, depth, fusion, mesh, model.
 
-    Each stage is kept in the workspace: run again to resume, --from STAGE to redo.
+    Each stage is kept in the workspace: run again to resume, --from STAGE to redo. Every run
+    ends by writing WS/report.html (open it with `etmvs view WS`).
     """
     from etmvs_cli.reconstruct import (
         DepthStageOptions,
         FusionStageOptions,
         MeshStageOptions,
+        ModelStageOptions,
         PipelineOptions,
         run_pipeline,
     )
@@ -195,9 +212,38 @@ def reconstruct(
                                 depth_ratios=parse_per_stage(depth_ratios, parse_float_list, "--depth-ratios"),
                                 cluster=on_cluster),
         fusion=FusionStageOptions(conf=conf, device=device, cluster=on_cluster),
-        mesh=MeshStageOptions(enabled=mesh, depth=mesh_depth),
+        mesh=MeshStageOptions(enabled=mesh, depth=mesh_depth, far_spacings=mesh_far, min_piece_share=mesh_min_piece),
+        model=ModelStageOptions(enabled=texture, faces=faces, texture_size=texture_size, texture_views=texture_views),
     )
     with progress_bar() as bars:
-        summary = run_pipeline(workspace, images, options, last_stage="mesh", from_stage=from_stage,
+        summary = run_pipeline(workspace, images, options, last_stage="model", from_stage=from_stage,
                                progress=StageBars(bars))
     print_summary(summary, workspace)
+
+
+@app.command()
+@reports_errors
+def view(
+    workspace: Path = typer.Argument(..., help="A workspace of `etmvs reconstruct`."),
+    open_browser: bool = typer.Option(True, "--open/--no-open", help="Open the page in the desktop's web browser (where there is a desktop); the path is printed either way."),
+) -> None:
+    """Open WS/report.html: the summary, the pictures and the textured model in a 3D view."""
+    import os
+    import sys
+    import webbrowser
+
+    from etmvs_cli.errors import InputError
+    from etmvs_cli.reconstruct import Workspace
+
+    ws = Workspace(workspace)
+    if not ws.report_path.is_file():
+        raise InputError("no report.html in this workspace; run etmvs reconstruct on it first", ws.root)
+    if not ws.model_glb_path.is_file():
+        console.print("[yellow]note[/]: no textured model in this workspace yet (the model stage has not run); "
+                      "the page shows the rest")
+    uri = ws.report_path.resolve().as_uri()
+    has_desktop = sys.platform in ("darwin", "win32") or bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+    if open_browser and has_desktop and webbrowser.open(uri):
+        console.print(f"opened {ws.report_path}")
+    else:
+        typer.echo(str(ws.report_path))

@@ -6,7 +6,8 @@ vertices below a low quantile of that density are removed, and so is anything ou
 cloud's (slightly padded) bounding box. The solve's octree spans the cloud, so a few stray
 points far from the surface would make every cell coarser: points outside the box that holds
 all but the outermost few of each axis (padded) are left out first. Vertex colours are
-interpolated from the points' colours.
+interpolated from the points' colours. After the solve, faces far from every point and small
+pieces are removed (:mod:`etmvs_cli.surface.clean`).
 """
 
 from __future__ import annotations
@@ -25,6 +26,8 @@ if TYPE_CHECKING:  # open3d takes seconds to import: only the meshing functions 
     import open3d as o3d
 
 MESH_SUFFIXES = (".ply", ".obj", ".off", ".stl", ".gltf", ".glb")
+#: the "far from every point" of the area share the mesh stage reports, in median point spacings
+FAR_METRIC_SPACINGS = 4.0
 
 
 @dataclass
@@ -36,6 +39,8 @@ class MeshOptions:
     - ``stray_share``: leave out the points outside the box from this quantile to 1 minus it on
       each axis, padded by 5 % of its size (0 keeps every point). In a cloud without strays
       the padding holds every point; far strays go, so they do not set the octree's extent.
+    - ``far_spacings``, ``min_piece_share``: the clean-up after the solve, see
+      :class:`etmvs_cli.surface.clean.CleanOptions` (0 and 0 keep the whole surface).
     """
 
     depth: int = 9
@@ -43,6 +48,13 @@ class MeshOptions:
     voxel_size: float | None = None
     crop: bool = True
     stray_share: float = 0.001
+    far_spacings: float = 4.0
+    min_piece_share: float = 0.01
+
+    def clean_options(self):
+        from etmvs_cli.surface.clean import CleanOptions
+
+        return CleanOptions(far_spacings=self.far_spacings, min_piece_share=self.min_piece_share)
 
     def validate(self) -> None:
         if not 1 <= self.depth <= 16:
@@ -53,6 +65,7 @@ class MeshOptions:
             raise InputError(f"voxel size must be positive, got {self.voxel_size}")
         if not 0.0 <= self.stray_share < 0.5:
             raise InputError(f"the stray share must be in [0, 0.5), got {self.stray_share}")
+        self.clean_options().validate()
 
 
 @dataclass
@@ -62,6 +75,9 @@ class MeshResult:
     num_triangles: int
     trimmed_vertices: int
     stray_points: int = 0
+    #: what the clean-up removed and the share of the area far from every point before and after
+    #: (see :func:`clean_and_measure`)
+    clean: dict | None = None
     #: the mesh written, for a caller that goes on with it (a preview) without reading it back
     mesh: o3d.geometry.TriangleMesh | None = field(default=None, repr=False)
 
@@ -128,16 +144,38 @@ def write_mesh(path: str | Path, mesh: o3d.geometry.TriangleMesh) -> None:
             raise write_failed(path)
 
 
+def clean_and_measure(mesh: o3d.geometry.TriangleMesh, points: np.ndarray,
+                      options: MeshOptions) -> tuple[o3d.geometry.TriangleMesh, dict]:
+    """Clean a Poisson mesh of ``points`` (N, 3) (:func:`etmvs_cli.surface.clean.clean_mesh`);
+    the record says what each rule removed and the share of the surface area farther than
+    :data:`FAR_METRIC_SPACINGS` median point spacings from every point, before and after."""
+    from etmvs_cli.surface.clean import PointIndex, clean_mesh, far_area_share
+
+    index = PointIndex(points)
+
+    def far_share(spacing: float) -> float:
+        return round(far_area_share(np.asarray(mesh.vertices), np.asarray(mesh.triangles), index,
+                                    FAR_METRIC_SPACINGS * spacing), 5)
+
+    spacing = index.median_spacing()
+    before = far_share(spacing)
+    mesh, report = clean_mesh(mesh, index, options.clean_options(), spacing)
+    return mesh, report.as_dict() | {"far_area_share_before": before, "far_area_share_after": far_share(spacing)}
+
+
 def mesh_point_cloud(points: np.ndarray, normals: np.ndarray, colors: np.ndarray | None,
                      out_path: str | Path, options: MeshOptions | None = None) -> MeshResult:
-    """Poisson-mesh points (see :func:`poisson_mesh`) and write the mesh to ``out_path``."""
+    """Poisson-mesh points (see :func:`poisson_mesh`), clean the mesh (:func:`clean_and_measure`)
+    and write it to ``out_path``."""
     out_path = Path(out_path)
     if out_path.suffix.lower() not in MESH_SUFFIXES:
         raise InputError(f"mesh format must be one of {', '.join(MESH_SUFFIXES)}", out_path)
+    options = options or MeshOptions()
     mesh, trimmed, strays = poisson_mesh(points, normals, colors, options)
+    mesh, clean = clean_and_measure(mesh, points, options)
     write_mesh(out_path, mesh)
     return MeshResult(path=out_path, num_vertices=len(mesh.vertices), num_triangles=len(mesh.triangles),
-                      trimmed_vertices=trimmed, stray_points=strays, mesh=mesh)
+                      trimmed_vertices=trimmed, stray_points=strays, clean=clean, mesh=mesh)
 
 
 def mesh_from_ply(cloud_path: str | Path, out_path: str | Path, options: MeshOptions | None = None) -> MeshResult:
