@@ -9,6 +9,8 @@ same way:
 - ``vertex, same photos``: the same mesh, each vertex coloured from its nearest points (inverse
   distance, 8 points) of a cloud fused with the held-back views left out as reference views, so
   that its colours come from the photos the texture used.
+- ``vertex, model faces``: the mesh decimated to the model's faces (the mesh the texture is
+  made for) with its own vertex colours (from every photo, as the first).
 
     python benchmarks/bench_texture.py runs/dino [--every 8] [--faces 200000] [--texture-size 4096]
 """
@@ -69,11 +71,13 @@ def main() -> None:
     print(f"mesh.ply {len(full.triangles):,} faces, the model {len(decimated.triangles):,}")
     started = time.perf_counter()
     textured, report = texture_mesh(np.asarray(decimated.vertices), np.asarray(decimated.triangles), sources,
-                                    TextureOptions(size=args.texture_size, blend_views=args.blend_views))
+                                    TextureOptions(size=args.texture_size, blend_views=args.blend_views,
+                                                   candidates=max(TextureOptions.candidates, args.blend_views)),
+                                    vertex_colours=np.asarray(decimated.vertex_colors) * 255)
     fair_colours = same_photo_colours(args.workspace, held, np.asarray(full.vertices))
     print(f"{args.workspace}: {len(every_view)} views, held back {held}; texture from {len(sources)} in "
           f"{time.perf_counter() - started:.1f} s ({report.patches} patches, scale {report.scale})")
-    names = ("texture", "vertex_all_photos", "vertex_same_photos")
+    names = ("texture", "vertex_all_photos", "vertex_same_photos", "vertex_model_faces")
     print(f"{'view':>5} {'pixels':>9} | " + " | ".join(f"{name:>18} PSNR   SSIM" for name in names))
     rows = []
     for view_index in held:
@@ -85,9 +89,12 @@ def main() -> None:
                                                          np.asarray(full.vertex_colors) * 255, *args_cam)
         fair_image, _ = render_vertex_colours(np.asarray(full.vertices), np.asarray(full.triangles), fair_colours,
                                               *args_cam)
-        mask = texture_covered & full_covered
+        model_image, model_covered = render_vertex_colours(
+            np.asarray(decimated.vertices), np.asarray(decimated.triangles), np.asarray(decimated.vertex_colors) * 255,
+            *args_cam)
+        mask = texture_covered & full_covered & model_covered
         row = {"view": view_index, "pixels": int(mask.sum())}
-        for name, image in zip(names, (texture_image, full_image, fair_image)):
+        for name, image in zip(names, (texture_image, full_image, fair_image, model_image)):
             row[name] = {"psnr": masked_psnr(image, photo, mask), "ssim": masked_ssim(image, photo, mask)}
         rows.append(row)
         print(f"{view_index:>5} {row['pixels']:>9} | "

@@ -257,7 +257,7 @@ def photos(folder: Path) -> Path:
     ("--texture-size", "1000", "--texture-size must be a power of two"),
     ("--texture-size", "32768", "from 256 to 16384"),
     ("--mesh-far", "-1", "--mesh-far"),
-    ("--texture-views", "5", "--texture-views must be from 1 to 4"),
+    ("--texture-views", "0", "--texture-views must be at least 1"),
     ("--mesh-min-piece", "1.5", "--mesh-min-piece"),
 ])
 def test_bad_model_options_fail_before_any_work(tmp_path, option, value, fragment):

@@ -112,13 +112,14 @@ class ModelStageOptions:
     enabled: bool = True
     faces: int = 200_000
     texture_size: int = 4096
-    texture_views: int = 4
+    texture_views: int = 16
 
     def model_options(self):
         from etmvs_cli.surface.model import ModelOptions
         from etmvs_cli.surface.texture import TextureOptions
 
-        return ModelOptions(faces=self.faces, texture=TextureOptions(size=self.texture_size,
+        candidates = max(TextureOptions.candidates, self.texture_views)
+        return ModelOptions(faces=self.faces, texture=TextureOptions(size=self.texture_size, candidates=candidates,
                                                                      blend_views=self.texture_views))
 
     def settings(self) -> dict:

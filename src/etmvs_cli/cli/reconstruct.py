@@ -165,7 +165,7 @@ def reconstruct(
     texture: bool = typer.Option(True, "--texture/--no-texture", help="Make the textured model (WS/model/model.obj + .mtl + .png and model.glb) as the last stage."),
     faces: int = typer.Option(200_000, "--faces", help="Faces of the textured model at most (quadric decimation of the mesh; mesh.ply keeps every face)."),
     texture_size: int = typer.Option(4096, "--texture-size", help="Side of the model's square texture in pixels, a power of two from 256 to 16384."),
-    texture_views: int = typer.Option(4, "--texture-views", help="Photos each face's texture is blended from, the best first (1: its best photo alone, the sharpest, with the most visible seams and the lowest scores on photos held back; see docs/textured_model.md)."),
+    texture_views: int = typer.Option(16, "--texture-views", help="Photos each face's texture is blended from, the best first (1: its best photo alone, the sharpest, with the most visible seams and the lowest scores on photos held back; see docs/textured_model.md)."),
     from_stage: str = FROM_OPT,
     max_image_size: int = MAX_IMAGE_SIZE_OPT,
     max_features: int = MAX_FEATURES_OPT,

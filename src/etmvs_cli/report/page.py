@@ -106,7 +106,7 @@ def report_html(workspace: str | Path, summary: dict) -> str:
         start = f' camera-orbit="{orbit[0]}deg {orbit[1]}deg auto"' if orbit else ""
         viewer = (f'<model-viewer id="model" src="data:model/gltf-binary;base64,{data}"{start} camera-controls '
                   'touch-action="pan-y" interaction-prompt="none" shadow-intensity="0" exposure="1" '
-                  'alt="The textured model" style="width:100%;height:70vh;background:#222"></model-viewer>'
+                  'alt="The textured model" style="width:100%;height:70vh;max-height:760px;background:#222"></model-viewer>'
                   "<p class=hint>Drag to turn, scroll or pinch to zoom, right-drag to move.</p>")
     return f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8">

@@ -67,12 +67,12 @@ class TextureOptions:
 
     size: int = 4096
     padding: int = 2
-    candidates: int = 4
+    candidates: int = 16
     smooth_rounds: int = 5
     level_exposure: bool = True
     fill: float = 0.75
     max_colour_difference: float = 40.0
-    blend_views: int = 4
+    blend_views: int = 16
 
     def validate(self) -> None:
         size = self.size
@@ -84,8 +84,10 @@ class TextureOptions:
         if available is not None and needed > available:
             raise InputError(f"--texture-size {size} needs about {needed / 2**30:.1f} GiB and "
                              f"{available / 2**30:.1f} GiB are free; choose a smaller one")
-        if not 1 <= self.blend_views <= self.candidates:
-            raise InputError(f"--texture-views must be from 1 to {self.candidates}, got {self.blend_views}")
+        if self.blend_views < 1:
+            raise InputError(f"--texture-views must be at least 1, got {self.blend_views}")
+        if self.blend_views > self.candidates:
+            raise InputError(f"blending {self.blend_views} views needs as many candidates, not {self.candidates}")
         if self.padding < 0 or self.smooth_rounds < 0 or not 0 < self.fill <= 1 or self.max_colour_difference < 0:
             raise InputError("texture options out of range")
 
@@ -347,6 +349,105 @@ def _pack_shelves(widths: np.ndarray, heights: np.ndarray, size: int) -> np.ndar
     return origins
 
 
+@dataclass
+class _Atlas:
+    """Where each patch's photo box goes: ``box_low`` (P, 2) its top-left photo pixel and
+    ``box_size`` (P, 2) its size there, ``size`` (P, 2) its size and ``origin`` (P, 2) its place
+    in the atlas; ``unseen_grid``: (rows, columns) of the unseen faces' cells (the last patch)."""
+
+    box_low: np.ndarray
+    box_size: np.ndarray
+    size: np.ndarray
+    origin: np.ndarray
+    scale: float
+    unseen_grid: tuple[int, int] | None
+
+
+def _layout(corner_pixels: np.ndarray, patch: np.ndarray, num_patches: int, unseen_count: int,
+            options: TextureOptions) -> _Atlas:
+    """Each patch's box in its photo (its corners' projections ``corner_pixels`` (F, 3, 2),
+    padded), all scaled by one factor, as large as lets them fit the atlas."""
+    flat_patch = np.repeat(patch, 3)
+    flat = corner_pixels.reshape(-1, 2)
+    low = np.full((num_patches, 2), np.inf)
+    high = np.full((num_patches, 2), -np.inf)
+    np.minimum.at(low, flat_patch, flat)
+    np.maximum.at(high, flat_patch, flat)
+    unseen_grid = None
+    if unseen_count:  # one 2 x 2 cell per face, in a block of (rows, columns) cells, the last patch
+        columns = int(np.ceil(np.sqrt(unseen_count)))
+        unseen_grid = (-(-unseen_count // columns), columns)
+        low[-1], high[-1] = 0, 2 * np.array(unseen_grid[::-1])
+    box_low = np.floor(low).astype(np.int64) - options.padding
+    box_size = np.maximum(np.ceil(high).astype(np.int64) + options.padding - box_low, 1)
+    scale = min(1.0, np.sqrt(options.fill * options.size**2 / float(np.prod(box_size, axis=1).sum())))
+    while scale > 1e-3:
+        size = np.maximum(np.ceil(box_size * scale).astype(np.int64), 2)
+        if unseen_grid is not None:
+            size[-1] = 2 * unseen_grid[1], 2 * unseen_grid[0]
+        origin = _pack_shelves(size[:, 0], size[:, 1], options.size)
+        if origin is not None:
+            return _Atlas(box_low, box_size, size, origin, float(scale), unseen_grid)
+        scale *= 0.9
+    raise InputError(f"{num_patches:,} patches do not fit a {options.size}-pixel texture; "
+                     "choose a larger --texture-size or fewer --faces")
+
+
+def _paint_patches(texture: np.ndarray, atlas: _Atlas, patch_view: np.ndarray, views: Sequence[TextureView],
+                   gains: np.ndarray, padding: int) -> None:
+    """Copy each patch's photo box (exposure-levelled) into its place in ``texture``."""
+    border = padding + 1  # boxes reach up to ``padding`` pixels past the photo's edges
+    for view_index in np.unique(patch_view[patch_view >= 0]):
+        image = views[view_index].load_rgb().astype(np.float32) * gains[view_index]
+        image = np.clip(image + 0.5, 0, 255).astype(np.uint8)
+        image = cv2.copyMakeBorder(image, border, border, border, border, cv2.BORDER_REPLICATE)
+        for index in np.flatnonzero(patch_view == view_index):
+            x0, y0 = atlas.box_low[index] + border
+            w, h = atlas.box_size[index]
+            ox, oy = atlas.origin[index]
+            aw, ah = atlas.size[index]
+            texture[oy:oy + ah, ox:ox + aw] = cv2.resize(image[y0:y0 + h, x0:x0 + w], (int(aw), int(ah)),
+                                                         interpolation=cv2.INTER_AREA)
+
+
+def _paint_unseen(texture: np.ndarray, atlas: _Atlas, colours: np.ndarray) -> None:
+    """The unseen faces' cells, ``colours`` (N, 3) in 0..255, into the last patch's place."""
+    rows, columns = atlas.unseen_grid
+    cells = np.full((rows * columns, 3), UNSEEN_GREY, np.uint8)
+    cells[: len(colours)] = np.clip(colours + 0.5, 0, 255).astype(np.uint8)
+    block = cells.reshape(rows, columns, 3).repeat(2, axis=0).repeat(2, axis=1)
+    ox, oy = atlas.origin[-1]
+    texture[oy:oy + block.shape[0], ox:ox + block.shape[1]] = block
+
+
+def _texture_coordinates(atlas: _Atlas, corner_pixels: np.ndarray, patch: np.ndarray, unseen_faces: np.ndarray,
+                         size: int) -> np.ndarray:
+    """(F, 3, 2) texture coordinates: each corner's photo pixel coordinates, into its patch's
+    place in the atlas; an unseen face's three corners at the centre of its cell."""
+    flat_patch = np.repeat(patch, 3)
+    stretch = atlas.size / atlas.box_size  # (P, 2) atlas pixels per photo pixel, per axis
+    uv = (atlas.origin[flat_patch] + (corner_pixels.reshape(-1, 2) - atlas.box_low[flat_patch])
+          * stretch[flat_patch]) / size
+    if atlas.unseen_grid is not None:
+        cell = np.repeat(np.arange(len(unseen_faces)), 3)
+        corner = np.column_stack([cell % atlas.unseen_grid[1], cell // atlas.unseen_grid[1]])
+        uv.reshape(-1, 3, 2)[unseen_faces] = ((atlas.origin[-1] + 2 * corner + 1.0) / size).reshape(-1, 3, 2)
+    return uv.reshape(-1, 3, 2)
+
+
+def _split_vertices(vertices: np.ndarray, triangles: np.ndarray, patch: np.ndarray, face_uvs: np.ndarray,
+                    texture: np.ndarray) -> TexturedMesh:
+    """One output vertex per (vertex, patch) pair: a vertex on a patch border has a texture
+    coordinate in each patch."""
+    num_patches = int(patch.max()) + 1
+    key = triangles.reshape(-1) * num_patches + np.repeat(patch, 3)
+    unique_keys, first, inverse = np.unique(key, return_index=True, return_inverse=True)
+    source = unique_keys // num_patches
+    return TexturedMesh(vertices=vertices[source], uvs=face_uvs.reshape(-1, 2)[first].astype(np.float32),
+                        triangles=inverse.reshape(-1, 3).astype(np.int64),
+                        normals=_vertex_normals(vertices, triangles)[source].astype(np.float32), texture=texture)
+
+
 def texture_mesh(vertices: np.ndarray, triangles: np.ndarray, views: Sequence[TextureView],
                  options: TextureOptions | None = None, progress: Callable[[int, int], None] | None = None,
                  vertex_colours: np.ndarray | None = None) -> tuple[TexturedMesh, TextureReport]:
@@ -372,89 +473,28 @@ def texture_mesh(vertices: np.ndarray, triangles: np.ndarray, views: Sequence[Te
     labels = smooth_labels(candidates, pairs, options.smooth_rounds)
     patch = _patches(labels, pairs)
     num_patches = int(patch.max()) + 1
-    unseen_patch = num_patches - 1 if (labels < 0).any() else None
     unseen_faces = np.flatnonzero(labels < 0)
-    if unseen_patch is not None:  # one 2 x 2 cell per face, in a block of (rows, columns) cells
-        columns = int(np.ceil(np.sqrt(len(unseen_faces))))
-        unseen_grid = (-(-len(unseen_faces) // columns), columns)
-
-    # each patch's box in its photo: corners' projections, padded
     patch_view = np.full(num_patches, -1, np.int64)
     patch_view[patch] = labels
+
     corner_pixels = np.zeros((len(triangles), 3, 2))
     for view_index in np.unique(labels[labels >= 0]):
         chosen = labels == view_index
         corner_pixels[chosen] = views[view_index].project(vertices)[0][triangles[chosen]]
-    flat_patch = np.repeat(patch, 3)
-    flat = corner_pixels.reshape(-1, 2)
-    low = np.full((num_patches, 2), np.inf)
-    high = np.full((num_patches, 2), -np.inf)
-    np.minimum.at(low, flat_patch, flat)
-    np.maximum.at(high, flat_patch, flat)
-    box_low = np.floor(low).astype(np.int64) - options.padding
-    box_high = np.ceil(high).astype(np.int64) + options.padding
-    if unseen_patch is not None:
-        box_low[unseen_patch], box_high[unseen_patch] = 0, 4
-    box_size = np.maximum(box_high - box_low, 1)
-
-    # one scale for every patch, as large as lets them fit
-    area = float(np.prod(box_size, axis=1).sum())
-    scale = min(1.0, np.sqrt(options.fill * options.size**2 / area))
-    while True:
-        atlas_size = np.maximum(np.ceil(box_size * scale).astype(np.int64), 2)
-        if unseen_patch is not None:
-            atlas_size[unseen_patch] = 2 * unseen_grid[1], 2 * unseen_grid[0]
-        origins = _pack_shelves(atlas_size[:, 0], atlas_size[:, 1], options.size)
-        if origins is not None:
-            break
-        scale *= 0.9
-
+    atlas = _layout(corner_pixels, patch, num_patches, len(unseen_faces), options)
     texture = np.full((options.size, options.size, 3), UNSEEN_GREY, np.uint8)
-    for view_index in np.unique(patch_view[patch_view >= 0]):
-        image = views[view_index].load_rgb().astype(np.float32) * gains[view_index]
-        image = np.clip(image + 0.5, 0, 255).astype(np.uint8)
-        border = options.padding + 1
-        image = cv2.copyMakeBorder(image, border, border, border, border, cv2.BORDER_REPLICATE)
-        for index in np.flatnonzero(patch_view == view_index):
-            (x0, y0), (x1, y1) = box_low[index] + border, box_high[index] + border
-            crop = image[y0:y1, x0:x1]
-            w, h = atlas_size[index]
-            ox, oy = origins[index]
-            texture[oy:oy + h, ox:ox + w] = cv2.resize(crop, (int(w), int(h)), interpolation=cv2.INTER_AREA)
-
-    if unseen_patch is not None:
-        colours = (np.full((len(unseen_faces), 3), UNSEEN_GREY, np.float64) if vertex_colours is None
+    _paint_patches(texture, atlas, patch_view, views, gains, options.padding)
+    if len(unseen_faces):
+        colours = (np.full((len(unseen_faces), 3), float(UNSEEN_GREY)) if vertex_colours is None
                    else np.asarray(vertex_colours, np.float64)[triangles[unseen_faces]].mean(axis=1))
-        cells = np.full((unseen_grid[0] * unseen_grid[1], 3), UNSEEN_GREY, np.uint8)
-        cells[: len(unseen_faces)] = np.clip(colours + 0.5, 0, 255).astype(np.uint8)
-        block = cells.reshape(*unseen_grid, 3).repeat(2, axis=0).repeat(2, axis=1)
-        ox, oy = origins[unseen_patch]
-        texture[oy:oy + block.shape[0], ox:ox + block.shape[1]] = block
-
-    # texture coordinates: the photo's pixel coordinates, into the patch's place in the atlas
-    stretch = atlas_size / box_size  # (P, 2) atlas pixels per photo pixel, per axis
-    uv = (origins[flat_patch] + (flat - box_low[flat_patch]) * stretch[flat_patch]) / options.size
-    if unseen_patch is not None:
-        unseen = flat_patch == unseen_patch
-        cell = np.searchsorted(unseen_faces, np.repeat(np.arange(len(triangles)), 3)[unseen])
-        corner = np.column_stack([cell % unseen_grid[1], cell // unseen_grid[1]])
-        uv[unseen] = (origins[unseen_patch] + 2 * corner + 1.0) / options.size
+        _paint_unseen(texture, atlas, colours)
+    face_uvs = _texture_coordinates(atlas, corner_pixels, patch, unseen_faces, options.size)
     if options.blend_views > 1:
-        blend_views(texture, uv.reshape(-1, 3, 2), vertices, triangles, candidates, gains, views, options.blend_views)
-
-    # split vertices by patch: one (vertex, patch) pair per output vertex
-    key = triangles.reshape(-1) * num_patches + flat_patch
-    unique_keys, first, inverse = np.unique(key, return_index=True, return_inverse=True)
-    source_vertex = unique_keys // num_patches
-    normals = _vertex_normals(vertices, triangles)
-    mesh = TexturedMesh(vertices=vertices[source_vertex], uvs=uv[first].astype(np.float32),
-                        triangles=inverse.reshape(-1, 3).astype(np.int64),
-                        normals=normals[source_vertex].astype(np.float32), texture=texture)
-    report = TextureReport(faces=len(triangles), unseen_faces=int((labels < 0).sum()),
-                           patches=num_patches - (unseen_patch is not None),
-                           views_used=int(len(np.unique(labels[labels >= 0]))), scale=round(float(scale), 4),
-                           seconds=round(time.perf_counter() - started, 3))
-    return mesh, report
+        blend_views(texture, face_uvs, vertices, triangles, candidates, gains, views, options.blend_views)
+    report = TextureReport(faces=len(triangles), unseen_faces=len(unseen_faces),
+                           patches=num_patches - (len(unseen_faces) > 0), views_used=len(np.unique(labels[labels >= 0])),
+                           scale=round(atlas.scale, 4), seconds=round(time.perf_counter() - started, 3))
+    return _split_vertices(vertices, triangles, patch, face_uvs, texture), report
 
 
 def atlas_texels(face_uvs: np.ndarray, size: int, rows_per_chunk: int = 256) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -501,20 +541,25 @@ def blend_views(texture: np.ndarray, face_uvs: np.ndarray, vertices: np.ndarray,
     padding keeps the plain copy of the patch's own photo."""
     size = texture.shape[0]
     texels, faces, weights = atlas_texels(face_uvs, size)
+    points = np.einsum("nc,ncd->nd", weights, vertices[triangles[faces]])  # (T, 3) each texel's surface point
     chosen = candidates.views[:, :count]
     score = np.where(chosen >= 0, candidates.scores[:, :count], 0.0)
     share = (score / np.maximum(score.sum(axis=1, keepdims=True), 1e-30)).astype(np.float32)
     total = np.zeros((len(texels), 3), np.float32)
     weight_sum = np.zeros(len(texels), np.float32)
-    texel_views = chosen[faces]  # (T, count)
+    # the texels of each face, as ranges of the texels sorted by face
+    by_face = np.argsort(faces, kind="stable")
+    face_texels = np.bincount(faces, minlength=len(triangles))
+    face_start = np.concatenate([[0], np.cumsum(face_texels)[:-1]])
     for view_index in np.unique(chosen[chosen >= 0]):
-        which, rank = np.nonzero(texel_views == view_index)
-        corners = vertices[triangles[faces[which]]]  # (n, 3, 3)
-        points = np.einsum("nc,ncd->nd", weights[which], corners)
+        face, rank = np.nonzero(chosen == view_index)
+        counts = face_texels[face]
+        offsets = np.repeat(face_start[face] - np.cumsum(counts) + counts, counts) + np.arange(counts.sum())
+        which = by_face[offsets]
         view = views[view_index]
-        pixels, _ = view.project(points)
+        pixels, _ = view.project(points[which])
         image = view.load_rgb().astype(np.float32) * gains[view_index].astype(np.float32)
-        weight = share[faces[which], rank]
+        weight = np.repeat(share[face, rank], counts)
         total[which] += weight[:, None] * _sample(image, pixels)
         weight_sum[which] += weight
     painted = weight_sum > 0
