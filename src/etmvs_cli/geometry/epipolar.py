@@ -37,8 +37,10 @@ def relative_pose(proj_ref, proj_src) -> tuple[np.ndarray, np.ndarray]:
     ``P = [[K @ E[:3, :4]], [0 0 0 1]]`` is the float32 numpy product; only then is P cast to
     float64, and the inverse and the product ``P_src @ inv(P_ref)`` are float64 (numpy
     ``linalg.inv`` and ``matmul``). This reproduces the rotation and translation of every real
-    view pair of the reference fixtures bit for bit; forming P in float64, or M in float32,
-    does not, and changes some label maps of :func:`search_epipolar_pairs`.
+    view pair of the reference fixtures bit for bit where OpenBLAS runs its AVX-512 kernels, and
+    to a few float64 ulps elsewhere (it rounds the 4 x 4 inverse differently); forming P in
+    float64, or M in float32, is off by far more, and changes some label maps of
+    :func:`search_epipolar_pairs`.
     """
     projections = []
     for proj in (proj_ref, proj_src):
