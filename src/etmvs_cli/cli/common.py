@@ -147,13 +147,6 @@ MESH_MIN_PIECE_OPT = typer.Option(
                                    "piece (0: keep them).")
 
 
-def describe_clean(clean: dict) -> str:
-    """What the mesh clean-up removed, in one line."""
-    return (f"{clean['far_faces']:,} faces far from every point and {clean['small_piece_faces']:,} in small pieces "
-            f"removed; area far from the points {clean['far_area_share_before']:.1%} -> "
-            f"{clean['far_area_share_after']:.1%}")
-
-
 def progress_bar() -> Progress:
     """A rich progress bar on stderr with count, elapsed and remaining time."""
     return Progress(

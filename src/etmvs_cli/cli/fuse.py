@@ -13,7 +13,6 @@ from etmvs_cli.cli.common import (
     MESH_FAR_OPT,
     MESH_MIN_PIECE_OPT,
     console,
-    describe_clean,
     parse_int_list,
     progress_bar,
     reports_errors,
@@ -112,8 +111,10 @@ def fuse(
         with console.status("meshing (screened Poisson)"):
             meshed = mesh_point_cloud(result.points, result.normals, result.colors, mesh, mesh_options)
         console.print(f"[green]wrote[/] {meshed.path} ({meshed.num_vertices:,} vertices, "
-                      f"{meshed.num_triangles:,} triangles; {meshed.trimmed_vertices:,} low-density vertices trimmed, "
-                      f"{meshed.stray_points:,} stray points far from the rest left out)")
+                      f"{meshed.num_triangles:,} triangles; {meshed.stray_points:,} stray points far from the rest "
+                      "left out)")
+        from etmvs_cli.surface.clean import describe_clean
+
         console.print(f"  mesh clean-up: {describe_clean(meshed.clean)}")
 
 

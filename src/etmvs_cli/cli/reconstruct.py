@@ -14,7 +14,6 @@ from etmvs_cli.cli.common import (
     MESH_MIN_PIECE_OPT,
     NDEPTHS_OPT,
     console,
-    describe_clean,
     fail,
     parse_float_list,
     parse_int_list,
@@ -92,6 +91,8 @@ def print_summary(summary: dict, workspace: Path) -> None:
         console.print(f"  [yellow]warning[/]: {describe_flat_views(flat)}")
     clean = (summary.get("mesh") or {}).get("clean")
     if clean:
+        from etmvs_cli.surface.clean import describe_clean
+
         console.print(f"  mesh clean-up: {describe_clean(clean)}")
     for key in ("cloud", "mesh", "model_glb", "model_obj", "contact_sheet", "cloud_preview", "mesh_preview",
                 "scene", "report"):

@@ -75,8 +75,8 @@ class MeshResult:
     num_triangles: int
     trimmed_vertices: int
     stray_points: int = 0
-    #: what the clean-up removed and the share of the area far from every point before and after
-    #: (see :func:`clean_and_measure`)
+    #: what the clean-up removed (and ``trimmed_vertices``, as above) and the share of the area far
+    #: from every point before and after (see :func:`clean_and_measure`)
     clean: dict | None = None
     #: the mesh written, for a caller that goes on with it (a preview) without reading it back
     mesh: o3d.geometry.TriangleMesh | None = field(default=None, repr=False)
@@ -173,6 +173,7 @@ def mesh_point_cloud(points: np.ndarray, normals: np.ndarray, colors: np.ndarray
     options = options or MeshOptions()
     mesh, trimmed, strays = poisson_mesh(points, normals, colors, options)
     mesh, clean = clean_and_measure(mesh, points, options)
+    clean = {"trimmed_vertices": trimmed, **clean}
     write_mesh(out_path, mesh)
     return MeshResult(path=out_path, num_vertices=len(mesh.vertices), num_triangles=len(mesh.triangles),
                       trimmed_vertices=trimmed, stray_points=strays, clean=clean, mesh=mesh)

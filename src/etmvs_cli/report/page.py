@@ -65,12 +65,10 @@ def _headline(summary: dict) -> list[tuple[str, str]]:
     mesh = summary.get("mesh") or {}
     if mesh.get("faces") is not None:
         rows.append(("mesh faces", f"{mesh['faces']:,}"))
-    clean = mesh.get("clean") or {}
-    if clean:
-        rows.append(("mesh clean-up", f"{clean['far_faces']:,} faces far from every point and "
-                                      f"{clean['small_piece_faces']:,} in small pieces removed"))
-        rows.append(("area far from the points", f"{clean['far_area_share_before']:.1%} before the clean-up, "
-                                                 f"{clean['far_area_share_after']:.1%} after"))
+    if mesh.get("clean"):
+        from etmvs_cli.surface.clean import describe_clean
+
+        rows.append(("mesh clean-up", describe_clean(mesh["clean"])))
     model = summary.get("model") or {}
     if model.get("faces") is not None:
         texture = model.get("texture", {})

@@ -55,6 +55,14 @@ class CleanReport:
         return asdict(self)
 
 
+def describe_clean(record: dict) -> str:
+    """What a mesh clean-up record (``summary.json``'s ``mesh.clean``) says, in one line."""
+    trimmed = f"{record['trimmed_vertices']:,} low-density vertices, " if "trimmed_vertices" in record else ""
+    return (f"{trimmed}{record['far_faces']:,} faces far from every point and {record['small_piece_faces']:,} "
+            f"in small pieces removed; area far from the points {record['far_area_share_before']:.1%} -> "
+            f"{record['far_area_share_after']:.1%}")
+
+
 class PointIndex:
     """Nearest-neighbour distances to a fused cloud ``points`` (N, 3)."""
 
