@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
+import cv2
+import numpy as np
 from typer.testing import CliRunner
 
 from etmvs_cli.cli import app
@@ -23,3 +27,12 @@ def assert_one_line_error(result, *fragments: str) -> str:
     for fragment in fragments:
         assert fragment in errors[0], (fragment, result.output)
     return errors[0]
+
+
+def noise_photos(folder: Path, count: int) -> Path:
+    """``count`` 320 x 240 photos of random noise (nothing to match) in a new ``folder``."""
+    rng = np.random.default_rng(7)
+    folder.mkdir(parents=True)
+    for i in range(count):
+        cv2.imwrite(str(folder / f"img{i}.jpg"), rng.integers(0, 255, (240, 320, 3), dtype=np.uint8))
+    return folder

@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from cli_helpers import assert_one_line_error, run_cli
+from cli_helpers import assert_one_line_error, noise_photos, run_cli
 from etmvs_cli.io.mvsnet import read_pair, read_pfm
 from etmvs_cli.io.ply import read_ply
 from etmvs_cli.reconstruct import DepthStageOptions, PipelineOptions, Progress, run_pipeline
@@ -22,14 +22,6 @@ DINO_BOX = "-0.061897,-0.018874,-0.057845,0.010897,0.068227,0.015495"
 
 def read_summary(workspace: Path) -> dict:
     return json.loads((workspace / "summary.json").read_text())
-
-
-def noise_photos(folder: Path, count: int) -> Path:
-    rng = np.random.default_rng(7)
-    folder.mkdir(parents=True)
-    for i in range(count):
-        cv2.imwrite(str(folder / f"img{i}.jpg"), rng.integers(0, 255, (240, 320, 3), dtype=np.uint8))
-    return folder
 
 
 @pytest.fixture(scope="module")

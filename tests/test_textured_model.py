@@ -15,7 +15,7 @@ import open3d as o3d
 import pytest
 from scipy.spatial.transform import Rotation
 
-from cli_helpers import assert_one_line_error, run_cli
+from cli_helpers import assert_one_line_error, noise_photos, run_cli
 from etmvs_cli.evaluation.image_metrics import masked_psnr, masked_ssim, ssim_map
 from etmvs_cli.report import write_report
 from etmvs_cli.surface.clean import CleanOptions, PointIndex, clean_mesh, far_area_share
@@ -242,16 +242,6 @@ def test_report_without_a_model_still_opens(tmp_path):
 # --- the command line -------------------------------------------------------------------------
 
 
-def photos(folder: Path) -> Path:
-    import cv2
-
-    folder.mkdir()
-    rng = np.random.default_rng(1)
-    for i in range(3):
-        cv2.imwrite(str(folder / f"p{i}.jpg"), rng.integers(0, 255, (120, 160, 3), dtype=np.uint8))
-    return folder
-
-
 @pytest.mark.parametrize(("option", "value", "fragment"), [
     ("--faces", "0", "--faces must be at least 4"),
     ("--texture-size", "1000", "--texture-size must be a power of two"),
@@ -261,14 +251,14 @@ def photos(folder: Path) -> Path:
     ("--mesh-min-piece", "1.5", "--mesh-min-piece"),
 ])
 def test_bad_model_options_fail_before_any_work(tmp_path, option, value, fragment):
-    result = run_cli("reconstruct", photos(tmp_path / "photos"), "--workspace", tmp_path / "ws", option, value)
+    result = run_cli("reconstruct", noise_photos(tmp_path / "photos", 3), "--workspace", tmp_path / "ws", option, value)
     assert_one_line_error(result, fragment)
     assert not (tmp_path / "ws" / "summary.json").exists()
 
 
 def test_view_and_model_need_a_workspace_with_them(tmp_path):
     assert_one_line_error(run_cli("view", tmp_path / "empty", "--no-open"), "no report.html")
-    folder = photos(tmp_path / "photos")
+    folder = noise_photos(tmp_path / "photos", 3)
     result = run_cli("reconstruct", folder, "--workspace", tmp_path / "ws", "--from", "model")
     assert_one_line_error(result, "--from model needs the poses stage done first")
     write_report(tmp_path / "ws2", {"stages": {}})

@@ -43,11 +43,13 @@ def _picture_uri(path: Path) -> str | None:
 
 
 def _size(num_bytes: int) -> str:
-    for unit in ("B", "kB", "MB", "GB"):
-        if num_bytes < 1000 or unit == "GB":
-            return f"{num_bytes:.0f} {unit}" if unit == "B" else f"{num_bytes:.1f} {unit}"
+    if num_bytes < 1000:
+        return f"{num_bytes} B"
+    for unit in ("kB", "MB", "GB"):
         num_bytes /= 1000
-    return ""
+        if num_bytes < 1000 or unit == "GB":
+            break
+    return f"{num_bytes:.1f} {unit}"
 
 
 def _rows(pairs) -> str:

@@ -21,6 +21,9 @@ if TYPE_CHECKING:
 #: points sampled for the median spacing and surface samples for the far-area share
 SPACING_SAMPLE = 20_000
 AREA_SAMPLES = 200_000
+#: the cells that order the queries span this many times the distance searched (about 16 point
+#: spacings across: a few hundred points of a surface)
+ORDER_CELL_SPACINGS = 4.0
 
 
 @dataclass
@@ -64,15 +67,16 @@ def describe_clean(record: dict) -> str:
 
 
 class PointIndex:
-    """Nearest-neighbour distances to a fused cloud ``points`` (N, 3)."""
+    """Nearest-neighbour queries on a fused cloud ``points`` (N, 3), through
+    :mod:`etmvs_cli.evaluation.neighbours` (queries in spatial order, spread over the threads)."""
 
     def __init__(self, points: np.ndarray):
-        from scipy.spatial import cKDTree
+        from etmvs_cli.evaluation.neighbours import build_tree
 
         if len(points) < 2:
             raise EmptyResultError(f"cannot measure distances to {len(points)} points")
         self.points = np.asarray(points, np.float64)
-        self.tree = cKDTree(self.points)
+        self.tree = build_tree(self.points)
 
     def median_spacing(self, sample: int = SPACING_SAMPLE, seed: int = 0) -> float:
         """Median distance of a point to its nearest other point (over a seeded sample)."""
@@ -81,10 +85,16 @@ class PointIndex:
         distances, _ = self.tree.query(chosen, k=2, workers=-1)
         return float(np.median(distances[:, 1]))
 
-    def distances(self, query: np.ndarray) -> np.ndarray:
-        """(M, 3) -> (M,) distance to the nearest point."""
-        distances, _ = self.tree.query(np.asarray(query, np.float64), k=1, workers=-1)
-        return distances
+    def farther_than(self, query: np.ndarray, distance: float) -> np.ndarray:
+        """(M, 3) -> (M,) bool: no point within ``distance``. The search stops at ``distance``,
+        so that queries far from every point (the bubbles) cost little."""
+        from etmvs_cli.evaluation.neighbours import nearest_distances
+
+        # cells of a few hundred points order the queries; the bound is just past ``distance``,
+        # so that a point at exactly ``distance`` is found and counts as near, as with an exact search
+        bound = float(np.nextafter(distance, np.inf))
+        nearest = nearest_distances(np.asarray(query, np.float64), self.tree, bound, order_cell=ORDER_CELL_SPACINGS * distance)
+        return nearest > distance
 
 
 def far_area_share(vertices: np.ndarray, triangles: np.ndarray, index: PointIndex, distance: float,
@@ -103,7 +113,7 @@ def far_area_share(vertices: np.ndarray, triangles: np.ndarray, index: PointInde
     a[flip], b[flip] = 1 - a[flip], 1 - b[flip]
     picked = corners[faces]
     where = picked[:, 0] + a[:, None] * (picked[:, 1] - picked[:, 0]) + b[:, None] * (picked[:, 2] - picked[:, 0])
-    return float(np.mean(index.distances(where) > distance))
+    return float(np.mean(index.farther_than(where, distance)))
 
 
 def clean_mesh(mesh: o3d.geometry.TriangleMesh, index: PointIndex, options: CleanOptions | None = None,
@@ -119,7 +129,7 @@ def clean_mesh(mesh: o3d.geometry.TriangleMesh, index: PointIndex, options: Clea
     far = np.zeros(before, dtype=bool)
     if options.far_spacings > 0 and before:
         centres = np.asarray(mesh.vertices)[triangles].mean(axis=1)
-        far = index.distances(centres) > options.far_spacings * spacing
+        far = index.farther_than(centres, options.far_spacings * spacing)
     mesh.remove_triangles_by_mask(far)
     small = 0
     if options.min_piece_share > 0 and len(mesh.triangles):

@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from etmvs_cli.errors import InputError
-from etmvs_cli.io.atomic import atomic_path, write_failed
+from etmvs_cli.io.atomic import atomic_path
 from etmvs_cli.surface.texture import TexturedMesh
 
 GLB_MAGIC = 0x46546C67  # "glTF"
@@ -139,10 +139,7 @@ def write_glb(path: str | Path, mesh: TexturedMesh, up: np.ndarray | None = None
               extras: dict | None = None) -> Path:
     """Write :func:`glb_bytes` atomically to ``path``."""
     path = Path(path)
-    data = glb_bytes(mesh, up, extras)
-    _write_bytes(path, data)
-    if path.stat().st_size != len(data):
-        raise write_failed(path)
+    _write_bytes(path, glb_bytes(mesh, up, extras))
     return path
 
 

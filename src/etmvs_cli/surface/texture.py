@@ -33,6 +33,7 @@ Faces no photo sees whole get one 2 x 2 texel cell each, in the mean colour of t
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -94,8 +95,6 @@ class TextureOptions:
 
 def _available_memory() -> int | None:
     try:
-        import os
-
         return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
     except (ValueError, OSError, AttributeError):
         return None
