@@ -8,6 +8,8 @@ Output layout (the reference test layout, read by ``etmvs fuse`` and third-party
     OUT/images/%08d.jpg        the resized reference image
     OUT/preview/%08d.png       image | depth | confidence, for people
     OUT/pair.txt               copied from the scene
+    OUT/masks/%08d.png         where the view has a mask: it at depth-map resolution (no depth
+                               and zero confidence where it is black)
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from etmvs_cli.errors import InputError
 from etmvs_cli.io.atomic import atomic_path, remove_temporaries
 from etmvs_cli.io.lock import folder_lock
 from etmvs_cli.io.mvsnet import CamFile, write_cam, write_pfm
+from etmvs_cli.masks import write_mask
 from etmvs_cli.preview import depth_preview, write_image
 from etmvs_cli.run import ClusterOptions, ViewJob, map_views
 from etmvs_cli.scene import Scene, ViewSet
@@ -63,6 +66,9 @@ class DepthOptions:
     overwrite: bool = False
     adapt_minutes: float = 0.0
     confidence: str = "final"
+    #: a folder of masks for the scene's views (:func:`scene_masks`); None: the scene's own masks/
+    masks: Path | None = None
+    masks_partial: bool = False
     cluster: ClusterOptions = field(default_factory=ClusterOptions)
 
     def validate(self) -> None:
@@ -125,6 +131,58 @@ def output_paths(out_dir: Path, view: int) -> dict[str, Path]:
         "image": out_dir / "images" / f"{view:08d}.jpg",
         "preview": out_dir / "preview" / f"{view:08d}.png",
     }
+
+
+def scene_masks(scene: Scene, mask_dir: Path | None = None, partial: bool = False) -> dict[int, Path]:
+    """View -> its mask file, each checked (:func:`etmvs_cli.masks.load_mask`) against its image.
+
+    Without ``mask_dir``: the scene's own ``masks/%08d.png`` (the views stage writes them from
+    ``--masks``), where there are any. With it: a mask named like the view's image file
+    (``00000000.jpg.png``, ``00000000.png``) or like the photo it came from (``views.json``), see
+    :func:`etmvs_cli.masks.find_masks`; every view must have one unless ``partial``.
+    """
+    from PIL import Image
+
+    from etmvs_cli.masks import load_mask, mask_candidates
+
+    images = {view: scene.image_path(view) for view in scene.view_ids}
+    if mask_dir is None:
+        found = {view: scene.root / "masks" / f"{view:08d}.png" for view in images}
+    else:
+        mask_dir = Path(mask_dir)
+        if not mask_dir.is_dir():
+            raise InputError("no such mask folder (--masks takes a folder of PNG masks, one per view)", mask_dir)
+        originals = {}
+        if (scene.root / "views.json").is_file():
+            from etmvs_cli.poses.scene_writer import read_views
+
+            originals = {int(v["id"]): v["name"] for v in read_views(scene.root).get("views", [])}
+        found = {}
+        for view, image in images.items():
+            names = [originals[view], image.name] if view in originals else [image.name]
+            candidates = [path for name in names for path in mask_candidates(mask_dir, name)]
+            found[view] = next((path for path in candidates if path.is_file()), candidates[0])
+        missing = [view for view, path in found.items() if not path.is_file()]
+        if len(missing) == len(images) or (missing and not partial):
+            raise InputError(f"no mask for {len(missing)} of {len(images)} views, first view {missing[0]} "
+                             f"(expected {found[missing[0]].name}); give every view a mask, or --masks-partial",
+                             mask_dir)
+    found = {view: path for view, path in found.items() if path.is_file()}
+    for view, path in found.items():
+        with Image.open(images[view]) as image:
+            load_mask(path, image.size)
+    return found
+
+
+def apply_mask(depth: np.ndarray, confidence: np.ndarray, mask_path: Path) -> np.ndarray:
+    """Zero ``depth`` and ``confidence`` (H, W), in place, where the mask at ``mask_path`` (any
+    size; resized to (H, W), nearest pixel) is black; returns the (H, W) bool mask."""
+    from etmvs_cli.masks import load_mask, resize_mask
+
+    keep = resize_mask(load_mask(mask_path), *depth.shape)
+    depth[~keep] = 0.0
+    confidence[~keep] = 0.0
+    return keep
 
 
 def view_is_done(out_dir: Path, view: int) -> bool:
@@ -229,6 +287,7 @@ def _run_depth_locked(
     missing = [v for v in views if v not in scene.pairs]
     if missing:
         raise InputError(f"--views names view(s) {missing} that pair.txt does not list", scene.root / "pair.txt")
+    masks = scene_masks(scene, options.masks, options.masks_partial)
     todo = [v for v in views if options.overwrite or not view_is_done(out_dir, v)]
     if todo and options.adapt_minutes > 0:
         from etmvs_cli.training.adapt import adapt_to_scene
@@ -250,7 +309,8 @@ def _run_depth_locked(
     for view in views:
         if view not in todo and on_view is not None:
             on_view(view, True)
-    job = ViewJob(setup=partial(_DepthWorker.start, scene.root.resolve(), out_dir.resolve(), options),
+    masks = {view: path.resolve() for view, path in masks.items()}
+    job = ViewJob(setup=partial(_DepthWorker.start, scene.root.resolve(), out_dir.resolve(), options, masks),
                   work=_DepthWorker.estimate, device=options.device)
     written = []
     for view in map_views(job, todo, options.cluster):
@@ -269,11 +329,12 @@ class _DepthWorker:
     device: torch.device
     out_dir: Path
     options: DepthOptions
+    masks: dict[int, Path]
 
     @classmethod
-    def start(cls, scene_dir: Path, out_dir: Path, options: DepthOptions) -> _DepthWorker:
+    def start(cls, scene_dir: Path, out_dir: Path, options: DepthOptions, masks: dict[int, Path]) -> _DepthWorker:
         device = resolve_device(options.device)
-        return cls(Scene(scene_dir), load_model(options, device), device, out_dir, options)
+        return cls(Scene(scene_dir), load_model(options, device), device, out_dir, options, masks)
 
     def estimate(self, view: int) -> int:
         """Depth and confidence of ``view``, its five files written; returns ``view``."""
@@ -282,5 +343,8 @@ class _DepthWorker:
             view, options.num_views, options.max_width, options.max_height, NUM_PLANES, options.interval_scale
         )
         depth, confidence, flat = predict_with_flatness(self.model, view_set, self.device, options.confidence)
+        keep = apply_mask(depth, confidence, self.masks[view]) if view in self.masks else None
         write_view_outputs(self.out_dir, view_set, depth, confidence, flat)
+        if keep is not None:
+            write_mask(self.out_dir / "masks" / f"{view:08d}.png", keep)
         return view

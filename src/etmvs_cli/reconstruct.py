@@ -6,6 +6,7 @@ maps), ``fusion`` (one coloured point cloud), ``mesh`` (Poisson surface, cleaned
 (the mesh decimated and textured from the photos). Workspace layout::
 
     WS/summary.json          what was found and made, seconds per stage, the state of each stage
+    WS/frames/               for a video: the frames chosen from it and frames.json (their times)
     WS/sfm/                  the structure-from-motion run (see :mod:`etmvs_cli.poses.sfm`)
     WS/poses.npz             the posed images every later stage starts from
     WS/scene/                images/, cams/, pair.txt, views.json (MVSNet layout)
@@ -30,7 +31,7 @@ import json
 import shutil
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from etmvs_cli.diagnostics import depth_range_notes, describe_flat_views, flat_views, low_keep_notes
@@ -39,6 +40,7 @@ from etmvs_cli.io.atomic import write_text_atomic
 from etmvs_cli.io.lock import folder_lock
 from etmvs_cli.poses.options import SfmOptions
 from etmvs_cli.poses.scene_writer import SceneOptions
+from etmvs_cli.poses.video import FrameOptions, is_video
 from etmvs_cli.run import ClusterOptions
 
 STAGES = ("poses", "views", "depth", "fusion", "mesh", "model")
@@ -129,6 +131,7 @@ class ModelStageOptions:
 @dataclass
 class PipelineOptions:
     sfm: SfmOptions = field(default_factory=SfmOptions)
+    frames: FrameOptions = field(default_factory=FrameOptions)
     scene: SceneOptions = field(default_factory=SceneOptions)
     depth: DepthStageOptions = field(default_factory=DepthStageOptions)
     fusion: FusionStageOptions = field(default_factory=FusionStageOptions)
@@ -161,6 +164,7 @@ class Workspace:
         if self.root.exists() and not self.root.is_dir():
             raise InputError("the workspace must be a folder, but a file has this name", self.root)
 
+    frames_dir = property(lambda self: self.root / "frames")
     sfm_dir = property(lambda self: self.root / "sfm")
     poses_path = property(lambda self: self.root / "poses.npz")
     scene_dir = property(lambda self: self.root / "scene")
@@ -195,7 +199,7 @@ class Workspace:
     def stage_folders(self, stage: str) -> list[Path]:
         """What a stage writes, removed before the stage is redone from scratch."""
         return {
-            "poses": [self.sfm_dir, self.poses_path, self.root / "import"],
+            "poses": [self.frames_dir, self.sfm_dir, self.poses_path, self.root / "import"],
             "views": [self.scene_dir, self.trajectory_path],
             "depth": [self.depth_dir, self.contact_sheet_path],
             "fusion": [self.cloud_path, self.cloud_path.with_suffix(".stats.json"), self.cloud_preview_path],
@@ -254,6 +258,7 @@ class _Run:
     summary: dict
     overwrite_depth: bool = False
     folder: object = None  # the scanned photos (sfm.ImageFolder), once checked
+    frames_seconds: float = 0.0  # choosing a video's frames
 
     def save(self) -> None:
         self.ws.save_summary(self.summary)
@@ -263,7 +268,10 @@ def _stage_settings(run: _Run, stage: str) -> dict:
     options = run.options
     if stage == "poses":
         sfm = {k: v for k, v in asdict(options.sfm).items() if k not in ("num_threads", "verbose")}
-        return {"source": "sfm", "images_dir": str(run.images_dir.resolve()) if run.images_dir else None, **sfm}
+        sfm["masks"] = None if options.sfm.masks is None else str(Path(options.sfm.masks).resolve())
+        video = {"frames": asdict(options.frames)} if run.images_dir is not None and is_video(run.images_dir) else {}
+        return {"source": "sfm", "images_dir": str(run.images_dir.resolve()) if run.images_dir else None, **sfm,
+                **video}
     if stage == "views":
         return asdict(options.scene)
     if stage == "depth":
@@ -285,9 +293,17 @@ def _run_poses(run: _Run) -> dict:
 
     if run.images_dir is None:
         raise InputError("structure from motion needs the folder of photos")
-    folder = run.folder or scan_images(run.images_dir)
-    steps = list(SFM_STEPS)
+    video = is_video(run.images_dir)
+    steps = ["frames", *SFM_STEPS] if video else list(SFM_STEPS)
     run.progress.begin("poses", len(steps))
+    sfm_options, frames = run.options.sfm, None
+    if video:
+        frames = _choose_frames(run, steps)
+        folder = scan_images(run.ws.frames_dir)
+        if sfm_options.matcher == "auto":  # frames in time order: neighbours in time, plus loop closures
+            sfm_options = replace(sfm_options, matcher="sequential")
+    else:
+        folder = run.folder or scan_images(run.images_dir)
     if folder.unreadable:
         run.progress.note(f"poses: skipping {len(folder.unreadable)} unreadable image(s): "
                           f"{', '.join(folder.unreadable[:5])}")
@@ -295,17 +311,42 @@ def _run_poses(run: _Run) -> dict:
     def on_step(name: str) -> None:
         run.progress.update("poses", done=steps.index(name), total=len(steps), note=name)
 
-    result = run_sfm(run.images_dir, run.ws.sfm_dir, run.options.sfm, on_step=on_step, folder=folder)
+    result = run_sfm(folder.root, run.ws.sfm_dir, sfm_options, on_step=on_step, folder=folder)
     model = read_colmap_model(result.model_dir, result.image_dir, source="sfm")
+    model.mask_dir = result.mask_dir
     model.save(run.ws.poses_path)
     run.progress.update("poses", done=len(steps), total=len(steps))
     if result.left_out:
         run.progress.note(f"poses: {len(result.left_out)} of {len(result.images)} images did not register: "
                           f"{', '.join(result.left_out[:8])}{' ...' if len(result.left_out) > 8 else ''}")
     details = result.to_json()
+    run.summary["georeference"] = result.georeference
+    sfm = run.options.sfm
+    if result.georeference.get("gps_photos") or sfm.georeference == "gps" or sfm.scale_distance is not None:
+        for note in result.notes:
+            run.progress.note(f"poses: {note}")
+    if frames is not None:
+        details["video"] = {key: value for key, value in frames.to_json().items() if key != "frames"}
+        details["video"].update(chosen=len(frames.frames), seconds=round(run.frames_seconds, 3))
+        run.summary["video"] = details["video"]
     run.summary.update(images=len(result.images), registered=len(result.registered),
                        left_out=result.left_out, sparse_points=result.points)
     return details
+
+
+def _choose_frames(run: _Run, steps: list[str]):
+    """The frames of the video ``run.images_dir``, chosen into ``WS/frames`` (:mod:`etmvs_cli.poses.video`)."""
+    from etmvs_cli.poses.video import extract_frames
+
+    run.progress.update("poses", done=0, total=len(steps), note="frames")
+    started = time.perf_counter()
+    selection = extract_frames(run.images_dir, run.ws.frames_dir, run.options.frames)
+    run.frames_seconds = time.perf_counter() - started
+    if selection.still_skipped:
+        run.progress.note(f"poses: {selection.still_skipped} stretch(es) of the video where the camera stood still "
+                          "gave no frame")
+    return selection
+
 
 
 def _run_views(run: _Run) -> dict:
@@ -378,21 +419,28 @@ def _run_fusion(run: _Run) -> dict:
     result = fuse_workspace(run.ws.depth_dir, run.ws.cloud_path, options,
                             progress=lambda done, total, _stats: run.progress.update("fusion", done=done, total=total))
     points = int(len(result.points))
+    if result.outside_masks:
+        run.progress.note(f"fusion: {result.outside_masks:,} points outside the masks left out")
     notes = low_keep_notes(result.views, options.for_workspace(run.ws.depth_dir).confidence_threshold(), options.method)
     for note in notes:
         run.progress.note(note)
     run.summary.update(points=points)
+    _comment_frame(run, run.ws.cloud_path)
     run.summary.setdefault("outputs", {})["cloud"] = run.ws.relative(run.ws.cloud_path)
     if write_cloud_preview(run.ws.depth_dir, result.points, result.colors, run.ws.cloud_preview_path):
         run.summary["outputs"]["cloud_preview"] = run.ws.relative(run.ws.cloud_preview_path)
-    return {"points": points, "low_keep_notes": notes}
+    masked = {} if result.outside_masks is None else {"outside_masks": result.outside_masks}
+    return {"points": points, **masked, "low_keep_notes": notes}
 
 
 def _run_mesh(run: _Run) -> dict:
     from etmvs_cli.fusion.mesh import mesh_from_ply
+    from etmvs_cli.masks import depth_mask_views
 
     run.progress.begin("mesh", 1)
-    result = mesh_from_ply(run.ws.cloud_path, run.ws.mesh_path, run.options.mesh.mesher_options())
+    result = mesh_from_ply(run.ws.cloud_path, run.ws.mesh_path, run.options.mesh.mesher_options(),
+                           masks=depth_mask_views(run.ws.depth_dir))
+    _comment_frame(run, run.ws.mesh_path)
     run.progress.update("mesh", done=1, total=1)
     details = {"vertices": int(result.num_vertices), "faces": int(result.num_triangles),
                "stray_points": int(result.stray_points), "clean": result.clean}
@@ -404,11 +452,22 @@ def _run_mesh(run: _Run) -> dict:
     return details
 
 
+def _comment_frame(run: _Run, ply_path: Path) -> None:
+    """Say in the PLY's header which frame its coordinates are in (the poses' georeference)."""
+    from etmvs_cli.io.ply import add_ply_comments
+    from etmvs_cli.poses.georeference import describe_frame
+
+    if run.summary.get("georeference"):
+        add_ply_comments(ply_path, describe_frame(run.summary["georeference"]))
+
+
 def _run_model(run: _Run) -> dict:
     from etmvs_cli.surface.model import build_model
 
     run.progress.begin("model", None)
+    extras = {"georeference": run.summary["georeference"]} if run.summary.get("georeference") else {}
     result = build_model(run.ws.mesh_path, run.ws.scene_dir, run.ws.model_dir, run.options.model.model_options(),
+                         extras=extras,
                          progress=lambda done, total: run.progress.update("model", done=done, total=total,
                                                                           note="choosing photos"))
     run.summary["model"] = result.details
@@ -419,7 +478,7 @@ def _run_model(run: _Run) -> dict:
 
 
 #: Top-level summary entries and ``outputs`` entries each stage writes (dropped when it is redone).
-_SUMMARY_KEYS = {"poses": ["images", "registered", "left_out", "sparse_points"], "views": ["views"],
+_SUMMARY_KEYS = {"poses": ["images", "registered", "left_out", "sparse_points", "video", "georeference"], "views": ["views"],
                  "depth": ["flat_views", "adapt"], "fusion": ["points"], "mesh": ["mesh"], "model": ["model"]}
 _OUTPUT_KEYS = {"poses": [], "views": ["scene"], "depth": ["depth", "contact_sheet"],
                 "fusion": ["cloud", "cloud_preview"],
@@ -605,8 +664,26 @@ def _validate_before_running(run: _Run, stages: list[str], from_stage: str | Non
             raise InputError("no poses in this workspace yet: give the folder of photos")
         from etmvs_cli.poses.images import scan_images
 
-        run.folder = scan_images(run.images_dir)
         run.options.sfm.validate()
+        if is_video(run.images_dir):
+            run.options.frames.validate()
+            if run.options.sfm.masks is not None:
+                raise InputError("--masks takes masks of photos; for a video, give a folder of its frames instead",
+                                 run.options.sfm.masks)
+        else:
+            run.folder = scan_images(run.images_dir)
+        if run.options.sfm.masks is not None:
+            from etmvs_cli.poses.sfm import read_photo_masks
+
+            read_photo_masks(run.folder, run.options.sfm)  # a missing or wrong mask fails before anything is written
+        if run.options.sfm.georeference == "gps":
+            from etmvs_cli.poses.georeference import read_gps_folder
+
+            names = run.folder.names if run.folder is not None else []
+            carried = len(read_gps_folder(run.images_dir, names)) if names else 0
+            if carried < 3:
+                raise InputError(f"--georeference gps needs GPS in at least 3 photos; {carried} of {len(names)} "
+                                 "carry it (auto keeps the model upright without)", run.images_dir)
     run.options.scene.validate()
     redo_from = STAGES.index(from_stage) if from_stage is not None else len(STAGES)
     depth_will_run = "depth" in stages and (redo_from <= STAGES.index("depth")

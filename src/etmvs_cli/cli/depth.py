@@ -38,6 +38,8 @@ def depth(
     confidence: str = typer.Option("final", "--confidence", help="final: the last stage's probability (DTU); product: the product of the four stages' (the authors' Tanks and Temples scripts, Lighthouse excepted)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Recompute views whose outputs already exist (default: skip them, so an interrupted run resumes)."),
     adapt: float = typer.Option(0.0, "--adapt", help="First fine-tune a copy of the weights on this scene's own views for at most this many minutes (self-supervised: photometric, smoothness and multi-view consistency losses, with the depth loss on a few synthetic scenes textured with its photos so that the weights do not drift), kept as OUT/adapted.ckpt and reused on a rerun; 0: no adaptation."),
+    masks: Path = typer.Option(None, "--masks", help="Folder of object masks, one PNG per view at its image's size (white = keep), named like the view's image (00000000.png) or like the photo it came from (views.json): no depth where a mask is black. Default: the scene's own masks/ folder, where it has one."),
+    masks_partial: bool = typer.Option(False, "--masks-partial", help="Let some views go without a mask."),
     cluster: str = CLUSTER_OPT,
     ray_address: str = RAY_ADDRESS_OPT,
     ray_actors: int = RAY_ACTORS_OPT,
@@ -60,6 +62,8 @@ def depth(
         overwrite=overwrite,
         adapt_minutes=adapt,
         confidence=confidence,
+        masks=masks,
+        masks_partial=masks_partial,
         cluster=cluster_options(cluster, ray_address, ray_actors, ray_cpus),
     )
     if options.views == []:

@@ -72,6 +72,10 @@ def fuse(
     mesh_min_piece: float = MESH_MIN_PIECE_OPT,
     save_masks: Annotated[bool, typer.Option(
         "--save-masks", help="Write photometric / geometric / final mask PNGs per view to <out stem>_masks/.")] = False,
+    masks: Annotated[Optional[Path], typer.Option(
+        "--masks", help="Folder of object masks named like the views (00000000.png), at the depth maps' size "
+                        "(white = keep): a point that a view sees on a black pixel is left out, and so is a mesh "
+                        "face. Default: WORKSPACE/masks/, which etmvs depth writes where it had masks.")] = None,
     cluster: str = CLUSTER_OPT,
     ray_address: Optional[str] = RAY_ADDRESS_OPT,
     ray_actors: int = RAY_ACTORS_OPT,
@@ -96,7 +100,7 @@ def fuse(
     given = {"conf": conf} if conf is not None else {}
     options = FusionOptions(**{**settings, "method": method, **given}, views=parse_int_list(views, "--views"),
                             device=device, min_views=min_views, max_reproj_px=max_reproj_px,
-                            max_rel_depth=max_rel_depth, normals=normals, save_masks=save_masks, workers=workers,
+                            max_rel_depth=max_rel_depth, normals=normals, save_masks=save_masks, masks=masks, workers=workers,
                             cluster=cluster_options(cluster, ray_address, ray_actors, ray_cpus))
     options.validate()
 
@@ -107,9 +111,14 @@ def fuse(
         console.print(f"[yellow]note[/]: {note}", soft_wrap=True)
     if result.mask_dir is not None:
         console.print(f"masks in {result.mask_dir}")
+    if result.outside_masks:
+        console.print(f"{result.outside_masks:,} points outside the object masks left out")
     if mesh is not None:
         with console.status("meshing (screened Poisson)"):
-            meshed = mesh_point_cloud(result.points, result.normals, result.colors, mesh, mesh_options)
+            from etmvs_cli.masks import depth_mask_views
+
+            meshed = mesh_point_cloud(result.points, result.normals, result.colors, mesh, mesh_options,
+                                      masks=depth_mask_views(workspace, masks))
         console.print(f"[green]wrote[/] {meshed.path} ({meshed.num_vertices:,} vertices, "
                       f"{meshed.num_triangles:,} triangles; {meshed.stray_points:,} stray points far from the rest "
                       "left out)")

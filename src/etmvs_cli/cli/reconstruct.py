@@ -105,15 +105,34 @@ def print_summary(summary: dict, workspace: Path) -> None:
     console.print(f"  summary       {workspace / 'summary.json'}")
 
 
+def parse_scale_distance(value: str | None) -> tuple[str, str, float] | None:
+    """``"a.jpg,b.jpg,2.5"`` -> ``("a.jpg", "b.jpg", 2.5)``."""
+    if value is None:
+        return None
+    parts = [part.strip() for part in value.rsplit(",", 2)]
+    try:
+        return parts[0], parts[1], float(parts[2])
+    except (IndexError, ValueError):
+        fail(f"--scale-distance: expected PHOTO_A,PHOTO_B,METRES such as img1.jpg,img7.jpg,2.5, got {value!r}")
+
+
 def sfm_options(max_image_size, max_features, matcher, camera_model, camera_mode, intrinsics, seed, threads,
-                verbose, mapper="auto", neighbours=30, guided="auto"):
+                verbose, mapper="auto", neighbours=30, guided="auto", masks=None, masks_partial=False,
+                georeference="auto", scale_distance=None):
     from etmvs_cli.poses.options import SfmOptions
 
     return SfmOptions(max_image_size=max_image_size, max_features=max_features, matcher=matcher,
                       camera_model=camera_model, camera_mode=camera_mode,
                       intrinsics=parse_numbers(intrinsics, "--intrinsics", "fx,fy,cx,cy"),
                       seed=seed, num_threads=threads, verbose=verbose, mapper=mapper,
-                      retrieval_neighbours=neighbours, guided=guided)
+                      retrieval_neighbours=neighbours, guided=guided, masks=masks, masks_partial=masks_partial,
+                      georeference=georeference, scale_distance=parse_scale_distance(scale_distance))
+
+
+def frame_options(frames):
+    from etmvs_cli.poses.video import FrameOptions
+
+    return FrameOptions(frames=frames)
 
 
 def scene_options(num_sources, depth_range, bbox):
@@ -125,11 +144,12 @@ def scene_options(num_sources, depth_range, bbox):
 
 
 # Options shared with ``etmvs sfm`` (defined once, used by both commands).
-IMAGES_ARG = typer.Argument(..., help="Folder of photos of one object or scene (jpg, png, tif, bmp), 3 or more, overlapping.")
+IMAGES_ARG = typer.Argument(..., help="Folder of photos of one object or scene (jpg, png, tif, bmp), 3 or more, overlapping; or a video of it (mp4, mov, m4v, avi, mkv, webm), whose sharpest frames are chosen into WS/frames.")
+FRAMES_OPT = typer.Option(None, "--frames", help="For a video: how many frames to choose, the sharpest of equal stretches of time (fewer where the camera stood still). Default: 2 a second, from 30 to 200.")
 WORKSPACE_OPT = typer.Option(..., "--workspace", help="Workspace folder for every output; a second run resumes in it.")
 MAX_IMAGE_SIZE_OPT = typer.Option(1600, "--max-image-size", help="Longest image side for feature extraction (pixels).")
 MAX_FEATURES_OPT = typer.Option(8192, "--max-features", help="SIFT features per image at most.")
-MATCHER_OPT = typer.Option("auto", "--matcher", help="Which image pairs are matched: auto (exhaustive up to 2 x NEIGHBOURS + 1 images; beyond, sequential for numbered video frames, else retrieval), exhaustive (every pair), sequential (each frame with its 10 successors) or retrieval (each image with its NEIGHBOURS most similar, by a descriptor built from the set's own features).")
+MATCHER_OPT = typer.Option("auto", "--matcher", help="Which image pairs are matched: auto (exhaustive up to 2 x NEIGHBOURS + 1 images; beyond, sequential for numbered video frames, else retrieval), exhaustive (every pair), sequential (each frame with its 10 successors and, to close loops, its 5 most similar frames) or retrieval (each image with its NEIGHBOURS most similar, by a descriptor built from the set's own features).")
 NEIGHBOURS_OPT = typer.Option(30, "--neighbours", help="Images each image is matched with by --matcher retrieval (pairs grow like NEIGHBOURS x images).")
 MAPPER_OPT = typer.Option("auto", "--mapper", help="auto (incremental below 200 images, global from 200), incremental (COLMAP) or global (GLOMAP-style: rotation averaging and global positioning, faster on large sets).")
 GUIDED_OPT = typer.Option("auto", "--guided", help="Guided matching: auto (a second, guided pass over the pairs of the images the first model leaves out), never, or always (every pair; slow on large photos).")
@@ -141,6 +161,10 @@ THREADS_OPT = typer.Option(-1, "--threads", help="CPU threads for structure from
 NUM_SOURCES_OPT = typer.Option(10, "--num-sources", help="Source views kept per view in pair.txt (MVSNet view selection).")
 DEPTH_RANGE_OPT = typer.Option(None, "--depth-range", help="MIN,MAX depth for every view, instead of the range from the sparse points.")
 BBOX_OPT = typer.Option(None, "--bbox", help="xmin,ymin,zmin,xmax,ymax,zmax of the object in world units; each view's depth range is that of the box.")
+MASKS_OPT = typer.Option(None, "--masks", help="Folder of object masks, one PNG per photo (NAME.png or STEM.png for photo NAME, its size, white = keep): no features, depth, points or mesh where a mask is black. Turned with the photo's EXIF orientation.")
+MASKS_PARTIAL_OPT = typer.Option(False, "--masks-partial", help="Let some photos go without a mask (by default every photo needs one).")
+GEOREFERENCE_OPT = typer.Option("auto", "--georeference", help="The model's frame: auto (turned upright from the cameras' up; in metres, east-north-up around the first photo with GPS, where at least 3 photos carry GPS that fixes the scale to 15 %), gps (as auto, and GPS in at least 3 photos required) or none (the frame structure from motion left). summary.json says what was done and why.")
+SCALE_DISTANCE_OPT = typer.Option(None, "--scale-distance", help="PHOTO_A,PHOTO_B,METRES: the distance between the places two photos were taken from, to put a model without usable GPS in metres.")
 FROM_OPT = typer.Option(None, "--from", help=f"Redo from this stage on: {', '.join(STAGES)}.")
 VERBOSE_OPT = typer.Option(False, "--verbose", help="Show COLMAP's log lines.")
 
@@ -182,6 +206,11 @@ def reconstruct(
     num_sources: int = NUM_SOURCES_OPT,
     depth_range: str = DEPTH_RANGE_OPT,
     bbox: str = BBOX_OPT,
+    masks: Path = MASKS_OPT,
+    masks_partial: bool = MASKS_PARTIAL_OPT,
+    frames: int = FRAMES_OPT,
+    georeference: str = GEOREFERENCE_OPT,
+    scale_distance: str = SCALE_DISTANCE_OPT,
     verbose: bool = VERBOSE_OPT,
     cluster: str = CLUSTER_OPT,
     ray_address: str = RAY_ADDRESS_OPT,
@@ -205,7 +234,9 @@ def reconstruct(
     on_cluster = cluster_options(cluster, ray_address, ray_actors, ray_cpus)
     options = PipelineOptions(
         sfm=sfm_options(max_image_size, max_features, matcher, camera_model, camera_mode, intrinsics, seed, threads,
-                        verbose, mapper=mapper, neighbours=neighbours, guided=guided),
+                        verbose, mapper=mapper, neighbours=neighbours, guided=guided, masks=masks,
+                        masks_partial=masks_partial, georeference=georeference, scale_distance=scale_distance),
+        frames=frame_options(frames),
         scene=scene_options(num_sources, depth_range, bbox),
         depth=DepthStageOptions(weights=weights, device=device, num_views=num_views, max_width=max_width,
                                 max_height=max_height, adapt_minutes=adapt,

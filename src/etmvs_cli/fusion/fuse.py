@@ -124,6 +124,9 @@ class FusionOptions:
       fit to the ``normal_neighbours`` nearest fused points, minutes on a DTU-sized scan) or
       ``"none"``; meshing needs normals.
     - ``save_masks``: write per-view mask PNGs (the geometric test then runs on every pixel).
+    - ``masks``: a folder of object masks ``%08d.png`` at the depth maps' size; by default the
+      workspace's own ``masks/`` where the depth stage wrote them. A fused point that a view
+      sees on a masked pixel is left out (:func:`etmvs_cli.masks.carve`).
     - ``workers``: reference views fused at the same time, each in its own thread with
       single-threaded tensor operations (0: one per PyTorch CPU thread, at most 4, on the CPU;
       one on CUDA); the result does not depend on it.
@@ -147,6 +150,7 @@ class FusionOptions:
     normals: str = "depth"
     normal_neighbours: int = 20
     save_masks: bool = False
+    masks: Path | None = None
     write_stats: bool = True
     workers: int = 0
     chunk_pairs: int = 1 << 18
@@ -268,6 +272,8 @@ class FusionResult:
     colors: np.ndarray
     normals: np.ndarray | None
     seconds: dict[str, float] = field(default_factory=dict)
+    #: fused points left out because a view's mask covers them (None: no masks)
+    outside_masks: int | None = None
 
     @property
     def num_points(self) -> int:
@@ -309,23 +315,44 @@ def fuse_workspace(
     stats_path = stats_path_for(out_ply) if options.write_stats else None
     _remove_stale_temporaries(out_ply, stats_path, mask_dir)
     cloud = fuse_cloud(workspace, options, progress=progress, mask_dir=mask_dir)
-    fused_at = time.perf_counter()
     if cloud.num_points == 0:
         raise EmptyResultError(explain_empty(cloud.views, options))
-    normals = cloud.normals
+    points, colors, normals, outside = _inside_masks(cloud, workspace, options)
+    fused_at = time.perf_counter()
     if options.normals == "open3d":
-        normals = estimate_normals(cloud.points, cloud.viewpoints, options.normal_neighbours)
+        normals = estimate_normals(points, cloud.viewpoints if outside is None else cloud.viewpoints[outside[1]],
+                                   options.normal_neighbours)
     normals_at = time.perf_counter()
-    write_ply(out_ply, cloud.points, colors=cloud.colors, normals=normals)
+    write_ply(out_ply, points, colors=colors, normals=normals)
     written_at = time.perf_counter()
     seconds = {"fusion": fused_at - started, "normals": normals_at - fused_at,
                "write": written_at - normals_at, "total": written_at - started}
     if stats_path is not None:
-        write_text_atomic(stats_path, json.dumps(_stats_document(workspace, out_ply, cloud, options, seconds),
-                                                 indent=2) + "\n")
+        document = _stats_document(workspace, out_ply, cloud, options, seconds)
+        if outside is not None:
+            document.update(num_points=len(points), outside_masks=outside[0])
+        write_text_atomic(stats_path, json.dumps(document, indent=2) + "\n")
     _remove_stale_temporaries(out_ply, stats_path, mask_dir)  # those of a view worker killed in this run
     return FusionResult(ply_path=out_ply, stats_path=stats_path, mask_dir=mask_dir, views=cloud.views,
-                        points=cloud.points, colors=cloud.colors, normals=normals, seconds=seconds)
+                        points=points, colors=colors, normals=normals, seconds=seconds,
+                        outside_masks=None if outside is None else outside[0])
+
+
+def _inside_masks(cloud: FusedCloud, workspace: str | Path, options: FusionOptions):
+    """The cloud's points, colours and normals that no view's mask leaves out, and ``None`` where
+    the workspace has no masks, else ``(how many were left out, (N,) bool kept)``. Raises
+    :class:`EmptyResultError` when the masks leave out every point."""
+    from etmvs_cli.masks import carve, depth_mask_views
+
+    views = depth_mask_views(workspace, options.masks)
+    if not views:
+        return cloud.points, cloud.colors, cloud.normals, None
+    keep = carve(cloud.points, views)
+    if not keep.any():
+        raise EmptyResultError(f"all {cloud.num_points:,} fused points fall outside the masks of "
+                               f"{len(views)} view(s); check that the masks are white on the object")
+    normals = None if cloud.normals is None else cloud.normals[keep]
+    return cloud.points[keep], cloud.colors[keep], normals, (int((~keep).sum()), keep)
 
 
 def _remove_stale_temporaries(out_ply: Path, stats_path: Path | None, mask_dir: Path | None) -> None:

@@ -12,6 +12,7 @@ pieces are removed (:mod:`etmvs_cli.surface.clean`).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -24,6 +25,8 @@ from etmvs_cli.io.ply import read_ply
 
 if TYPE_CHECKING:  # open3d takes seconds to import: only the meshing functions load it
     import open3d as o3d
+
+    from etmvs_cli.masks import MaskedView
 
 MESH_SUFFIXES = (".ply", ".obj", ".off", ".stl", ".gltf", ".glb")
 #: the "far from every point" of the area share the mesh stage reports, in median point spacings
@@ -163,10 +166,25 @@ def clean_and_measure(mesh: o3d.geometry.TriangleMesh, points: np.ndarray,
     return mesh, report.as_dict() | {"far_area_share_before": before, "far_area_share_after": far_share(spacing)}
 
 
+def remove_outside_masks(mesh: o3d.geometry.TriangleMesh, views: Sequence[MaskedView]) -> int:
+    """Remove, in place, the faces whose centroid a view sees on a masked pixel
+    (:func:`etmvs_cli.masks.carve`); returns how many."""
+    from etmvs_cli.masks import carve
+
+    vertices, triangles = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
+    outside = ~carve(vertices[triangles].mean(axis=1), views)
+    if outside.any():
+        mesh.remove_triangles_by_mask(outside)
+        mesh.remove_unreferenced_vertices()
+    return int(outside.sum())
+
+
 def mesh_point_cloud(points: np.ndarray, normals: np.ndarray, colors: np.ndarray | None,
-                     out_path: str | Path, options: MeshOptions | None = None) -> MeshResult:
-    """Poisson-mesh points (see :func:`poisson_mesh`), clean the mesh (:func:`clean_and_measure`)
-    and write it to ``out_path``."""
+                     out_path: str | Path, options: MeshOptions | None = None,
+                     masks: Sequence[MaskedView] = ()) -> MeshResult:
+    """Poisson-mesh points (see :func:`poisson_mesh`), clean the mesh (:func:`clean_and_measure`),
+    remove what the views' ``masks`` leave out (:func:`remove_outside_masks`) and write it to
+    ``out_path``."""
     out_path = Path(out_path)
     if out_path.suffix.lower() not in MESH_SUFFIXES:
         raise InputError(f"mesh format must be one of {', '.join(MESH_SUFFIXES)}", out_path)
@@ -174,14 +192,20 @@ def mesh_point_cloud(points: np.ndarray, normals: np.ndarray, colors: np.ndarray
     mesh, trimmed, strays = poisson_mesh(points, normals, colors, options)
     mesh, clean = clean_and_measure(mesh, points, options)
     clean = {"trimmed_vertices": trimmed, **clean}
+    if masks:
+        clean["outside_mask_faces"] = remove_outside_masks(mesh, masks)
+        if len(mesh.triangles) == 0:
+            raise EmptyResultError("every face of the mesh falls outside the masks")
     write_mesh(out_path, mesh)
     return MeshResult(path=out_path, num_vertices=len(mesh.vertices), num_triangles=len(mesh.triangles),
                       trimmed_vertices=trimmed, stray_points=strays, clean=clean, mesh=mesh)
 
 
-def mesh_from_ply(cloud_path: str | Path, out_path: str | Path, options: MeshOptions | None = None) -> MeshResult:
-    """Mesh a fused PLY (it must have normals, as ``etmvs fuse`` writes them)."""
+def mesh_from_ply(cloud_path: str | Path, out_path: str | Path, options: MeshOptions | None = None,
+                  masks: Sequence[MaskedView] = ()) -> MeshResult:
+    """Mesh a fused PLY (it must have normals, as ``etmvs fuse`` writes them); see
+    :func:`mesh_point_cloud` for ``masks``."""
     cloud = read_ply(cloud_path)
     if "normals" not in cloud:
         raise InputError("point cloud has no normals (fuse with normals to mesh it)", cloud_path)
-    return mesh_point_cloud(cloud["points"], cloud["normals"], cloud.get("colors"), out_path, options)
+    return mesh_point_cloud(cloud["points"], cloud["normals"], cloud.get("colors"), out_path, options, masks)

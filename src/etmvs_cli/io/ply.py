@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -45,6 +46,23 @@ def write_ply(
         with open(tmp, "wb") as fh:
             fh.write("\n".join(header).encode("ascii"))
             fh.write(vertex.tobytes())
+
+
+def add_ply_comments(path: str | Path, comments: list[str]) -> None:
+    """Insert ``comment`` lines (one line each, ASCII) after the ``format`` line of a PLY file's
+    header, atomically; the body is copied unchanged."""
+    path = Path(path)
+    with open(path, "rb") as source:
+        head = source.read(1 << 16)
+        end = head.find(b"end_header")
+        start = head.find(b"\n", head.find(b"format")) + 1
+        if end < 0 or start <= 0 or not head.startswith(b"ply"):
+            raise InputError("not a PLY file (no header)", path)
+        lines = b"".join(f"comment {' '.join(c.split())}\n".encode("ascii", "replace") for c in comments)
+        with atomic_path(path) as tmp:
+            with open(tmp, "wb") as target:
+                target.write(head[:start] + lines + head[start:])
+                shutil.copyfileobj(source, target, 1 << 22)
 
 
 def read_ply(path: str | Path) -> dict[str, np.ndarray]:

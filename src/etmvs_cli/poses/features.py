@@ -66,8 +66,9 @@ def _check_intrinsics(intrinsics: tuple[float, float, float, float], folder: Ima
                          folder.root)
 
 
-def extract_features(folder: ImageFolder, database: Path, options: SfmOptions) -> None:
-    """Import the images into a fresh COLMAP database and extract SIFT features."""
+def extract_features(folder: ImageFolder, database: Path, options: SfmOptions, mask_dir: Path | None = None) -> None:
+    """Import the images into a fresh COLMAP database and extract SIFT features; with
+    ``mask_dir`` (COLMAP's ``NAME.png`` masks of the photos as stored there), none in masked pixels."""
     import pycolmap
 
     if options.intrinsics is not None:
@@ -80,6 +81,8 @@ def extract_features(folder: ImageFolder, database: Path, options: SfmOptions) -
     reader.camera_model = first_camera_model(options)
     if options.intrinsics is not None:
         reader.camera_params = ",".join(repr(float(v)) for v in options.intrinsics)
+    if mask_dir is not None:
+        reader.mask_path = mask_dir
     # Importing first gives image ids in a fixed order (by camera, then name), whatever the
     # extraction threads do; each call makes one camera in SINGLE mode.
     for group in camera_groups(options, folder):

@@ -24,7 +24,8 @@ class SparseModel:
     ``extrinsics`` (V, 4, 4, world-to-camera) float64, for images of ``sizes`` (V, 2) =
     ``(width, height)``; ``points`` (P, 3) float64 (P may be 0); ``observations`` V int64 arrays,
     the indices of the points each image sees; ``depth_ranges`` (V, 2) when the source gives them
-    (an MVSNet cam file's depth line), else ``None``; ``source`` says where the poses came from.
+    (an MVSNet cam file's depth line), else ``None``; ``source`` says where the poses came from;
+    ``mask_dir``: where the images' masks are (``NAME.png``, :mod:`etmvs_cli.masks`), if any.
     """
 
     names: list[str]
@@ -36,10 +37,12 @@ class SparseModel:
     observations: list[np.ndarray] = field(default_factory=list)
     depth_ranges: np.ndarray | None = None
     source: str = ""
+    mask_dir: Path | None = None
 
     def __post_init__(self) -> None:
         count = len(self.names)
         self.image_dir = Path(self.image_dir)
+        self.mask_dir = None if self.mask_dir is None else Path(self.mask_dir)
         self.intrinsics = np.asarray(self.intrinsics, dtype=np.float64).reshape(count, 3, 3)
         self.extrinsics = np.asarray(self.extrinsics, dtype=np.float64).reshape(count, 4, 4)
         self.sizes = np.asarray(self.sizes, dtype=np.int64).reshape(count, 2)
@@ -65,6 +68,13 @@ class SparseModel:
     def image_path(self, view: int) -> Path:
         return self.image_dir / self.names[view]
 
+    def mask_path(self, view: int) -> Path | None:
+        """The mask of ``view``, or ``None`` where it has none."""
+        if self.mask_dir is None:
+            return None
+        path = self.mask_dir / f"{self.names[view]}.png"
+        return path if path.is_file() else None
+
     def save(self, path: str | Path) -> None:
         """Write the model to one ``.npz`` file, atomically."""
         lengths = np.array([len(o) for o in self.observations], dtype=np.int64)
@@ -81,6 +91,8 @@ class SparseModel:
         }
         if self.depth_ranges is not None:
             arrays["depth_ranges"] = self.depth_ranges
+        if self.mask_dir is not None:
+            arrays["mask_dir"] = np.array(str(self.mask_dir))
         with atomic_path(path) as tmp:
             with open(tmp, "wb") as fh:
                 np.savez(fh, **arrays)
@@ -104,6 +116,7 @@ class SparseModel:
                     observations=list(splits),
                     depth_ranges=data["depth_ranges"] if "depth_ranges" in data else None,
                     source=str(data["source"]),
+                    mask_dir=Path(str(data["mask_dir"])) if "mask_dir" in data else None,
                 )
         except (OSError, KeyError, ValueError) as exc:
             raise InputError(f"not a saved pose model ({exc.__class__.__name__})", path) from None

@@ -1,8 +1,9 @@
 """Which image pairs to match.
 
 ``exhaustive``: every pair (n (n - 1) / 2). ``sequential``: each image with its successors in name
-order (video frames). ``retrieval``: each image with its ``k`` most similar images by a global
-descriptor of its own SIFT features (:func:`vlad_descriptors`), so the number of pairs grows like
+order (video frames), and with its few most similar images (loop closure by retrieval).
+``retrieval``: each image with its ``k`` most similar images by a global descriptor of its own SIFT
+features (:func:`vlad_descriptors`), so the number of pairs grows like
 ``k * n`` instead of ``n^2`` (hloc's ``pairs_from_retrieval`` does the same with learned
 descriptors). The choice of pairs from a similarity matrix is one pure function,
 :func:`pairs_from_similarity`.
@@ -141,9 +142,12 @@ def retrieval_pairs(descriptors: list[np.ndarray], k: int, seed: int = 0) -> lis
 def candidate_pairs(matcher: str, names: list[str], options: SfmOptions,
                     descriptors: Callable[[], list[np.ndarray]]) -> list[Pair]:
     """The pairs ``matcher`` chooses among ``names``; ``descriptors()`` gives each image's SIFT
-    descriptors (read only for ``retrieval``)."""
+    descriptors (read only for ``retrieval`` and the loop closures of ``sequential``)."""
     if matcher == "exhaustive":
         return exhaustive_pairs(len(names))
     if matcher == "sequential":
-        return sequential_pairs(len(names), options.sequential_overlap)
+        pairs = set(sequential_pairs(len(names), options.sequential_overlap))
+        if options.loop_closure > 0 and len(names) > options.sequential_overlap + 1:
+            pairs.update(retrieval_pairs(descriptors(), options.loop_closure, options.seed))
+        return sorted(pairs)
     return retrieval_pairs(descriptors(), options.retrieval_neighbours, options.seed)

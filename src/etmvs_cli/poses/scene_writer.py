@@ -5,6 +5,7 @@ Layout::
     OUT/images/%08d.jpg       the images, view ids in file-name order
     OUT/cams/%08d_cam.txt     extrinsic, intrinsic, ``depth_min depth_interval 192 depth_max``
     OUT/pair.txt              the best sources of each view (MVSNet view selection)
+    OUT/masks/%08d.png        the views' masks, where the model has them (:mod:`etmvs_cli.masks`)
     OUT/views.json            view id -> original file name, per-view point count and depth range,
                               and the images left out (with the reason)
 """
@@ -30,6 +31,7 @@ from etmvs_cli.geometry.view_selection import (
     select_sources,
 )
 from etmvs_cli.io.atomic import atomic_path, write_failed, write_text_atomic
+from etmvs_cli.masks import load_mask, write_mask
 from etmvs_cli.io.mvsnet import CamFile, PairEntry, write_cam, write_pair
 from etmvs_cli.poses.images import STORED_PIXELS
 from etmvs_cli.poses.model import SparseModel
@@ -181,6 +183,9 @@ def write_scene(
             model.image_path(source_view), out_dir / "images" / f"{view:08d}.jpg",
             tuple(model.sizes[source_view]), options.jpeg_quality,
         )
+        mask_path = model.mask_path(source_view)
+        if mask_path is not None:
+            write_mask(out_dir / "masks" / f"{view:08d}.png", load_mask(mask_path, tuple(model.sizes[source_view])))
         interval = (d_max - d_min) / NUM_PLANES
         write_cam(
             out_dir / "cams" / f"{view:08d}_cam.txt",
@@ -216,6 +221,7 @@ def _subset(model: SparseModel, views: list[int]) -> SparseModel:
         observations=[model.observations[v] for v in views],
         depth_ranges=None if model.depth_ranges is None else model.depth_ranges[views],
         source=model.source,
+        mask_dir=model.mask_dir,
     )
 
 

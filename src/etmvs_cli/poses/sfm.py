@@ -13,6 +13,8 @@ Output layout under ``SFM_DIR``::
     sparse/                  the model kept: the largest, with the partial models merged in
     undistorted/images/      the registered images, undistorted to pinhole cameras
     undistorted/sparse/      the kept model with those pinhole cameras (COLMAP binary)
+    masks/                   with --masks: the photos' masks, upright, as COLMAP reads them (NAME.png)
+    undistorted/masks/       with --masks: the masks undistorted like the images (NAME.png)
 """
 
 from __future__ import annotations
@@ -23,6 +25,8 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+
+import numpy as np
 
 from etmvs_cli.errors import ReconstructionError
 from etmvs_cli.poses.colmap import colmap_logging
@@ -35,7 +39,15 @@ from etmvs_cli.poses.pairs import candidate_pairs, choose_matcher
 #: The steps of a run, in order (``upright`` only where a photo's EXIF orientation turns it).
 #: ``guided`` (a second, guided matching pass over the pairs of the images the first model left
 #: out, then the model grown) only where the first model leaves images out.
-SFM_STEPS = ("upright", "features", "matching", "mapping", "guided", "merging", "undistortion")
+#: ``georeference``: the model turned upright and, where GPS allows, put in metres
+#: (:mod:`etmvs_cli.poses.georeference`).
+SFM_STEPS = ("upright", "features", "matching", "mapping", "guided", "merging", "georeference", "undistortion")
+
+
+#: GPS sets the scale only where its relative 1-sigma uncertainty is below this: with phone GPS
+#: as coarse as the spread of the cameras the estimate is biased upwards, and above about 0.17 a
+#: scale two or three times too large can pass as "known to 25 %".
+MAX_SCALE_UNCERTAINTY = 0.15
 
 
 @dataclass
@@ -48,7 +60,9 @@ class SfmResult:
     used; ``candidate_pairs`` chosen for matching, ``guided_pairs`` matched again with guidance
     and ``matched_pairs`` with verified matches in the end;
     ``focal_lengths`` of the kept model's cameras; ``model_dir``/``image_dir``: the undistorted
-    pinhole model and images; ``seconds``: per step.
+    pinhole model and images; ``mask_dir``: their undistorted masks (``NAME.png``), with
+    ``masked`` photos having one; ``georeference``: what turned and scaled the model (its
+    record) and ``notes`` for the user; ``seconds``: per step.
     """
 
     images: list[str]
@@ -68,6 +82,10 @@ class SfmResult:
     image_dir: Path
     unreadable: list[str] = field(default_factory=list)
     seconds: dict[str, float] = field(default_factory=dict)
+    mask_dir: Path | None = None
+    masked: int = 0
+    georeference: dict = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
 
     def to_json(self) -> dict:
         return {
@@ -85,6 +103,8 @@ class SfmResult:
             "matched_pairs": self.matched_pairs,
             "camera_model": self.camera_model,
             "focal_lengths": [round(f, 3) for f in self.focal_lengths],
+            **({"masked_photos": self.masked} if self.mask_dir is not None else {}),
+            "georeference": self.georeference,
             "seconds": {k: round(v, 3) for k, v in self.seconds.items()},
         }
 
@@ -102,6 +122,67 @@ def undistort(model_dir: Path, image_dir: Path, out_dir: Path, num_threads: int 
         shutil.rmtree(out_dir)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     pycolmap.undistort_images(out_dir, model_dir, image_dir, num_threads=num_threads)
+
+
+def read_photo_masks(folder: ImageFolder, options: SfmOptions) -> dict[str, np.ndarray]:
+    """Photo name -> (H, W) bool mask, upright like the photo (:func:`etmvs_cli.masks.read_mask`),
+    for the photos of ``folder`` (as scanned, before any upright copy) that have one in
+    ``options.masks``. Raises :class:`InputError` naming the mask at fault."""
+    from etmvs_cli.masks import find_masks, read_mask
+
+    found = find_masks(options.masks, folder.names, options.masks_partial)
+    return {name: read_mask(path, folder.sizes[name], folder.orientations.get(name, 1)) for name, path in found.items()}
+
+
+def write_extraction_masks(masks: dict[str, np.ndarray], folder: ImageFolder, out_dir: Path) -> Path:
+    """COLMAP's ``NAME.png`` masks in ``out_dir`` for every photo of ``folder`` (all white where a
+    photo has none, so that extraction reads one for each)."""
+    from etmvs_cli.masks import write_mask
+
+    for name in folder.names:
+        width, height = folder.sizes[name]
+        write_mask(out_dir / f"{name}.png", masks.get(name, np.ones((height, width), dtype=bool)))
+    return out_dir
+
+
+def undistort_masks(masks: dict[str, np.ndarray], distorted, undistorted_dir: Path, out_dir: Path) -> int:
+    """The masks of the registered photos resampled to their undistorted pinhole images
+    (:func:`etmvs_cli.masks.undistort_mask`), written as ``out_dir/NAME.png``; returns how many.
+    ``distorted``: the kept ``pycolmap.Reconstruction``; ``undistorted_dir``: its undistorted model."""
+    import pycolmap
+
+    from etmvs_cli.masks import undistort_mask, write_mask
+
+    pinhole = pycolmap.Reconstruction(undistorted_dir)
+    cameras = {image.name: distorted.cameras[image.camera_id] for image in distorted.images.values() if image.has_pose}
+    written = 0
+    for image in pinhole.images.values():
+        if image.name in masks and image.name in cameras:
+            keep = undistort_mask(masks[image.name], cameras[image.name], pinhole.cameras[image.camera_id])
+            write_mask(out_dir / f"{image.name}.png", keep)
+            written += 1
+    return written
+
+
+def orient_model(reconstruction, photo_dir: Path, options: SfmOptions):
+    """Turn ``reconstruction`` (a ``pycolmap.Reconstruction``, in place) upright and, where the
+    photos in ``photo_dir`` carry GPS that fixes the scale, into metres east-north-up
+    (:func:`etmvs_cli.poses.georeference.georeference`); returns the
+    :class:`~etmvs_cli.poses.georeference.Georeference`."""
+    import pycolmap
+
+    from etmvs_cli.poses.georeference import georeference, read_gps_folder
+
+    images = sorted((image for image in reconstruction.images.values() if image.has_pose), key=lambda i: i.name)
+    names = [image.name for image in images]
+    poses = np.stack([image.cam_from_world().matrix() for image in images])
+    gps = read_gps_folder(photo_dir, names) if options.georeference != "none" else {}
+    result = georeference(names, poses[:, :, :3], poses[:, :, 3], gps, options.georeference, options.scale_distance,
+                          max_scale_uncertainty=MAX_SCALE_UNCERTAINTY)
+    similarity = result.similarity
+    reconstruction.transform(pycolmap.Sim3d(similarity.scale, pycolmap.Rotation3d(similarity.rotation),
+                                            similarity.translation))
+    return result
 
 
 @contextlib.contextmanager
@@ -131,6 +212,8 @@ def run_sfm(
     options = options or SfmOptions()
     options.validate()
     folder = folder or scan_images(image_dir)
+    photo_dir = folder.root  # the photos as given, with their EXIF (GPS)
+    masks = read_photo_masks(folder, options) if options.masks is not None else {}
     sfm_dir = Path(sfm_dir)
     database = sfm_dir / "database.db"
     matcher = choose_matcher(options, folder.names)
@@ -152,7 +235,8 @@ def run_sfm(
             folder = upright_folder(folder, sfm_dir / "images", options.num_threads)
             done("upright")
         step("features")
-        extract_features(folder, database, options)
+        mask_dir = write_extraction_masks(masks, folder, sfm_dir / "masks") if masks else None
+        extract_features(folder, database, options, mask_dir)
         done("features")
         step("matching")
         pairs = candidate_pairs(matcher, folder.names, options, lambda: read_descriptors(database, folder.names))
@@ -184,14 +268,19 @@ def run_sfm(
         kept, joined = models[0], 0
         if options.merge_models and len(models) > 1:
             kept, joined = merge_models(models, database, folder.root, sfm_dir / "merged", options)
+        done("merging")
+        step("georeference")
+        oriented = orient_model(kept, photo_dir, options)
+        done("georeference")
         sparse = sfm_dir / "sparse"
         if sparse.exists():
             shutil.rmtree(sparse)
         sparse.mkdir(parents=True)
         kept.write(sparse)
-        done("merging")
         step("undistortion")
         undistort(sparse, folder.root, sfm_dir / "undistorted", options.num_threads)
+        masked = undistort_masks(masks, kept, sfm_dir / "undistorted" / "sparse",
+                                 sfm_dir / "undistorted" / "masks") if masks else 0
         done("undistortion")
     registered = sorted(_registered_names(kept))
     return SfmResult(
@@ -212,4 +301,8 @@ def run_sfm(
         image_dir=sfm_dir / "undistorted" / "images",
         unreadable=folder.unreadable,
         seconds=seconds,
+        mask_dir=sfm_dir / "undistorted" / "masks" if masks else None,
+        masked=masked,
+        georeference=oriented.record,
+        notes=list(oriented.notes),
     )

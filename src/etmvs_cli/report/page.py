@@ -60,6 +60,16 @@ def _headline(summary: dict) -> list[tuple[str, str]]:
     rows = []
     if summary.get("images") is not None:
         rows.append(("photos registered", f"{summary.get('registered')} of {summary['images']}"))
+    video = summary.get("video")
+    if video:
+        rows.append(("video", f"{video.get('chosen')} frames chosen of {video.get('decoded')} "
+                              f"({video.get('duration_s', 0):.1f} s)"))
+    if summary.get("georeference"):
+        from etmvs_cli.poses.georeference import describe_frame
+
+        frame = describe_frame(summary["georeference"])[0].removeprefix("frame: ")
+        note = summary["georeference"].get("note")
+        rows.append(("frame", f"{frame}{f' ({note})' if note else ''}"))
     if summary.get("views") is not None:
         rows.append(("depth maps", f"{summary['views']}"))
     if summary.get("points") is not None:

@@ -61,8 +61,9 @@ class CleanReport:
 def describe_clean(record: dict) -> str:
     """What a mesh clean-up record (``summary.json``'s ``mesh.clean``) says, in one line."""
     trimmed = f"{record['trimmed_vertices']:,} low-density vertices, " if "trimmed_vertices" in record else ""
+    masked = f", {record['outside_mask_faces']:,} outside the masks" if "outside_mask_faces" in record else ""
     return (f"{trimmed}{record['far_faces']:,} faces far from every point and {record['small_piece_faces']:,} "
-            f"in small pieces removed; area far from the points {record['far_area_share_before']:.1%} -> "
+            f"in small pieces{masked} removed; area far from the points {record['far_area_share_before']:.1%} -> "
             f"{record['far_area_share_after']:.1%}")
 
 

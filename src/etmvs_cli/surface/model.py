@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from etmvs_cli.errors import InputError
+from etmvs_cli.poses.georeference import cameras_up
 from etmvs_cli.surface.texture import TextureOptions, TexturedMesh, TextureView, texture_mesh
 
 #: faces of the model by default: a GLB that a phone browser opens (a few MB of geometry)
@@ -63,13 +64,6 @@ def scene_views(scene_dir: str | Path, exclude: Sequence[int] = ()) -> list[Text
     return views
 
 
-def cameras_up(views: Sequence[TextureView]) -> np.ndarray:
-    """(3,) the mean "up" of the cameras (image rows run down, so up is each camera's -y axis)."""
-    ups = np.stack([-view.extrinsic[1, :3] for view in views])
-    mean = ups.mean(axis=0)
-    return mean / max(np.linalg.norm(mean), 1e-30)
-
-
 def decimate(mesh, faces: int):
     """``mesh`` (open3d) with at most ``faces`` faces (quadric error decimation); -> (mesh, seconds)."""
     started = time.perf_counter()
@@ -81,9 +75,10 @@ def decimate(mesh, faces: int):
 
 
 def build_model(mesh_path: str | Path, scene_dir: str | Path, out_dir: str | Path, options: ModelOptions | None = None,
-                progress: Callable[[int, int], None] | None = None) -> ModelResult:
+                progress: Callable[[int, int], None] | None = None, extras: dict | None = None) -> ModelResult:
     """Decimate the mesh at ``mesh_path``, texture it from the scene's photos and write
-    ``out_dir/model.{obj,mtl,png,glb}``."""
+    ``out_dir/model.{obj,mtl,png,glb}``; ``extras``: JSON-able facts for the glTF asset's extras
+    (the frame's georeference)."""
     import open3d as o3d
 
     from etmvs_cli.surface.export import viewer_orbit, write_glb, write_obj
@@ -105,9 +100,9 @@ def build_model(mesh_path: str | Path, scene_dir: str | Path, out_dir: str | Pat
     started = time.perf_counter()
     out_dir = Path(out_dir)
     obj, mtl, png = write_obj(out_dir, textured)
-    up = cameras_up(views)
+    up = cameras_up(np.stack([view.extrinsic[:3, :3] for view in views]))
     glb = write_glb(out_dir / "model.glb", textured, up=up,
-                    extras={"faces": len(textured.triangles), "source": mesh_path.name})
+                    extras={"faces": len(textured.triangles), "source": mesh_path.name, **(extras or {})})
     paths = {"obj": obj, "mtl": mtl, "texture": png, "glb": glb}
     details = {"faces_before": faces_before, "faces": len(textured.triangles), "vertices": len(textured.vertices),
                "texture_size": options.texture.size, "decimate_seconds": round(decimate_seconds, 3),
