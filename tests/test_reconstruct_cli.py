@@ -132,6 +132,14 @@ def test_sfm_on_the_example(sfm_workspace):
     assert summary["left_out"] == []
     assert summary["sparse_points"] > 300
     assert set(summary["seconds"]) == {"poses", "views"}
+    # the plaster dino is weakly textured and its lens narrow: the low peak threshold, the relaxed
+    # mapper thresholds and the pinhole camera are what register all eight photos
+    details = summary["stages"]["poses"]["details"]
+    assert details["peak_threshold"] == "weak texture" and details["camera_model"] == "SIMPLE_PINHOLE"
+    assert 2500 < details["focal_lengths"][0] < 4000  # Middlebury's calibration: 3310 px
+    # through an 11-degree lens the principal point trades off against the rotations: not freed
+    refinement = details["principal_point_refinement"]
+    assert not refinement["refined"] and refinement["principal_point_shift"] > 0.05
     views = json.loads((sfm_workspace / "scene" / "views.json").read_text())
     assert [v["name"] for v in views["views"]] == names
     assert [v["id"] for v in views["views"]] == list(range(len(names)))

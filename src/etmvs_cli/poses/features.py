@@ -12,17 +12,34 @@ from etmvs_cli.poses.options import AUTO_FIRST_MODEL, KNOWN_INTRINSICS_MODEL, Sf
 from etmvs_cli.poses.pairs import Pair
 
 
-def _extraction_options(options: SfmOptions):
+#: SIFT's peak threshold for weakly textured photos, below COLMAP's 1/150 (:func:`extract_features`).
+WEAK_TEXTURE_PEAK_THRESHOLD = 0.002
+#: Fewer features than this in the median photo at COLMAP's peak threshold mark a weakly textured set.
+WEAK_TEXTURE_FEATURES = 1500
+
+
+def _extraction_options(options: SfmOptions, peak_threshold: float | None = None):
     import pycolmap
 
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.max_image_size = options.max_image_size
     extraction.num_threads = options.num_threads
     extraction.sift.max_num_features = options.max_features
-    # Below COLMAP's default (1/150) so that weakly textured objects still get features; the
-    # per-image cap above keeps textured scenes bounded.
-    extraction.sift.peak_threshold = 0.002
+    if peak_threshold is not None:
+        extraction.sift.peak_threshold = peak_threshold
     return extraction
+
+
+def median_features(database: Path) -> float:
+    """The median number of features per image in ``database``."""
+    import pycolmap
+
+    db = pycolmap.Database.open(database)
+    try:
+        counts = [db.num_keypoints_for_image(image.image_id) for image in db.read_all_images()]
+    finally:
+        db.close()
+    return float(np.median(counts)) if counts else 0.0
 
 
 def _matching_options(options: SfmOptions):
@@ -66,9 +83,26 @@ def _check_intrinsics(intrinsics: tuple[float, float, float, float], folder: Ima
                          folder.root)
 
 
-def extract_features(folder: ImageFolder, database: Path, options: SfmOptions, mask_dir: Path | None = None) -> None:
+def extract_features(folder: ImageFolder, database: Path, options: SfmOptions, mask_dir: Path | None = None) -> str:
     """Import the images into a fresh COLMAP database and extract SIFT features; with
-    ``mask_dir`` (COLMAP's ``NAME.png`` masks of the photos as stored there), none in masked pixels."""
+    ``mask_dir`` (COLMAP's ``NAME.png`` masks of the photos as stored there), none in masked pixels.
+
+    Features are extracted at COLMAP's peak threshold (1/150); where the median photo then has
+    fewer than :data:`WEAK_TEXTURE_FEATURES` (a weakly textured object: a plaster figure, a
+    painted wall), they are extracted again at :data:`WEAK_TEXTURE_PEAK_THRESHOLD`, which finds
+    the faint ones too. Textured scenes reach the per-image cap at the default threshold, and the
+    lower one would only cost time (a third more extraction and matching on 6 MP photos) for
+    weaker features. Returns ``"default"`` or ``"weak texture"``: the threshold kept.
+    """
+    _extract(folder, database, options, mask_dir, None)
+    if median_features(database) >= WEAK_TEXTURE_FEATURES:
+        return "default"
+    _extract(folder, database, options, mask_dir, WEAK_TEXTURE_PEAK_THRESHOLD)
+    return "weak texture"
+
+
+def _extract(folder: ImageFolder, database: Path, options: SfmOptions, mask_dir: Path | None,
+             peak_threshold: float | None) -> None:
     import pycolmap
 
     if options.intrinsics is not None:
@@ -83,15 +117,49 @@ def extract_features(folder: ImageFolder, database: Path, options: SfmOptions, m
         reader.camera_params = ",".join(repr(float(v)) for v in options.intrinsics)
     if mask_dir is not None:
         reader.mask_path = mask_dir
-    # Importing first gives image ids in a fixed order (by camera, then name), whatever the
-    # extraction threads do; each call makes one camera in SINGLE mode.
+    # Importing first gives image ids in a fixed order (by camera group, then name), whatever the
+    # extraction threads do. Each image gets a camera of its own here: COLMAP verifies the pairs
+    # of images that share a camera at about twice the cost and keeps fewer of them (castle-P19:
+    # 36 s and 139 pairs instead of 16 s and 149), so the groups share their camera only after
+    # matching (:func:`share_cameras`).
     for group in camera_groups(options, folder):
-        mode = pycolmap.CameraMode.SINGLE if len(group) > 1 else pycolmap.CameraMode.PER_IMAGE
-        pycolmap.import_images(database, folder.root, camera_mode=mode, image_names=group, options=reader)
+        pycolmap.import_images(database, folder.root, camera_mode=pycolmap.CameraMode.PER_IMAGE, image_names=group,
+                               options=reader)
     pycolmap.extract_features(
         database, folder.root, image_names=folder.names, reader_options=reader,
-        extraction_options=_extraction_options(options), device=pycolmap.Device.cpu,
+        extraction_options=_extraction_options(options, peak_threshold), device=pycolmap.Device.cpu,
     )
+
+
+def share_cameras(database: Path, groups: list[list[str]]) -> None:
+    """Give the images of each group (names) the camera of the group's first image, in the
+    database's images and frames (each image's frame then belongs to that camera's rig). The
+    cameras and rigs no image uses any more stay in the database, unused."""
+    import pycolmap
+
+    db = pycolmap.Database.open(database)
+    try:
+        images = {image.name: image for image in db.read_all_images()}
+        frames = {frame.frame_id: frame for frame in db.read_all_frames()}
+        rigs = {rig.ref_sensor_id.id: rig for rig in db.read_all_rigs()}
+        changed = []
+        for group in groups:
+            camera_id = images[group[0]].camera_id
+            sensor = pycolmap.sensor_t(pycolmap.SensorType.CAMERA, camera_id)
+            for name in group[1:]:
+                image = images[name]
+                frame = frames[image.frame_id]
+                frame.rig_id = rigs[camera_id].rig_id
+                frame.clear_data_ids()
+                frame.add_data_id(pycolmap.data_t(sensor, image.image_id))
+                image.camera_id = camera_id
+                changed.append((frame, image))
+        for frame, _ in changed:  # the frames first: an image must be in its frame
+            db.update_frame(frame)
+        for _, image in changed:
+            db.update_image(image)
+    finally:
+        db.close()
 
 
 def image_ids(database: Path) -> dict[str, int]:

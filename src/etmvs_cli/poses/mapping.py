@@ -17,20 +17,21 @@ from etmvs_cli.poses.features import first_camera_model
 MIN_MERGE_POINTS = 5
 
 
-def _mapping_options(options: SfmOptions):
+def _mapping_options(options: SfmOptions, relaxed: bool = True):
+    """The incremental mapper's options: COLMAP's thresholds, or with ``relaxed`` the lower ones
+    that let it start and grow on small object captures with few matches per pair."""
     import pycolmap
 
     mapping = pycolmap.IncrementalPipelineOptions()
     mapping.num_threads = options.num_threads
     mapping.random_seed = options.seed
     mapping.min_model_size = MIN_IMAGES
-    # Small object captures give few matches per pair; these thresholds let the mapper start
-    # and grow on them (COLMAP's defaults are 100 and 30 inliers, 0.25 ratio, 16 degrees).
-    mapping.mapper.init_min_num_inliers = 30
-    mapping.mapper.abs_pose_min_num_inliers = 12
-    mapping.mapper.abs_pose_min_inlier_ratio = 0.1
-    mapping.mapper.init_min_tri_angle = 8.0
-    mapping.triangulation.ignore_two_view_tracks = False
+    if relaxed:  # COLMAP's defaults are 100 and 30 inliers, 0.25 ratio, 16 degrees, two-view tracks ignored
+        mapping.mapper.init_min_num_inliers = 30
+        mapping.mapper.abs_pose_min_num_inliers = 12
+        mapping.mapper.abs_pose_min_inlier_ratio = 0.1
+        mapping.mapper.init_min_tri_angle = 8.0
+        mapping.triangulation.ignore_two_view_tracks = False
     if options.intrinsics is not None:  # a calibrated camera: bundle adjustment keeps it
         mapping.ba_refine_focal_length = False
         mapping.ba_refine_principal_point = False
@@ -60,8 +61,10 @@ def _global_options(options: SfmOptions):
     return pipeline
 
 
-def mapper_models(mapper: str, database: Path, image_dir: Path, models_dir: Path, options: SfmOptions) -> list:
-    """Run the ``incremental`` or ``global`` mapper; its models, largest first."""
+def mapper_models(mapper: str, database: Path, image_dir: Path, models_dir: Path, options: SfmOptions,
+                  relaxed: bool = True) -> list:
+    """Run the ``incremental`` (with ``relaxed`` thresholds, :func:`_mapping_options`) or
+    ``global`` mapper; its models, largest first."""
     import pycolmap
 
     pycolmap.set_random_seed(options.seed)
@@ -71,7 +74,7 @@ def mapper_models(mapper: str, database: Path, image_dir: Path, models_dir: Path
     if mapper == "global":
         found = pycolmap.global_mapping(database, image_dir, models_dir, _global_options(options))
     else:
-        found = pycolmap.incremental_mapping(database, image_dir, models_dir, _mapping_options(options))
+        found = pycolmap.incremental_mapping(database, image_dir, models_dir, _mapping_options(options, relaxed))
     return sorted(found.values(), key=lambda rec: rec.num_reg_images(), reverse=True)
 
 
@@ -126,34 +129,83 @@ def _model_quality(models: list) -> tuple[int, int]:
     return models[0].num_reg_images(), models[0].compute_num_observations()
 
 
-def map_images(database: Path, folder: ImageFolder, sfm_dir: Path, options: SfmOptions,
-               mapper: str = "incremental") -> tuple[list, str]:
-    """Mapping (``mapper``) with the chosen camera model; ``(models largest first, model name)``.
+def _registers_all(models: list, count: int) -> bool:
+    return bool(models) and models[0].num_reg_images() == count
 
-    With ``camera_model="auto"`` and photos without an EXIF focal length, the mapper runs twice
-    on the same features and matches, with ``SIMPLE_RADIAL`` and with ``SIMPLE_PINHOLE`` cameras,
-    and the run whose largest model registers more images, then explains more image
-    observations, wins. (Without a focal-length prior, with narrow lenses, the distortion
-    parameter can absorb a wrong focal length and lead the radial run into a consistent-looking
-    but wrong model with few points.) Photos whose EXIF gives the focal length are mapped once,
-    with ``SIMPLE_RADIAL``.
+
+def mapped_with_thresholds(mapper: str, database: Path, folder: ImageFolder, models_dir: Path,
+                           options: SfmOptions) -> tuple[list, str]:
+    """The incremental mapper with COLMAP's thresholds and, where its largest model leaves photos
+    out, again with the relaxed ones (:func:`_mapping_options`), keeping the run that registers
+    more, then explains more; ``(models largest first, "default" or "relaxed")``. COLMAP's
+    thresholds give the more accurate and faster model where every photo registers with them
+    (castle-P19: docs/reconstruct.md); the relaxed ones are for weak links."""
+    models = mapper_models(mapper, database, folder.root, models_dir, options, relaxed=False)
+    if mapper != "incremental" or _registers_all(models, len(folder.names)):
+        return models, "default"
+    relaxed_dir = models_dir.with_name(models_dir.name + "_relaxed")
+    relaxed = mapper_models(mapper, database, folder.root, relaxed_dir, options, relaxed=True)
+    if _model_quality(relaxed) > _model_quality(models):
+        shutil.rmtree(models_dir)
+        shutil.move(relaxed_dir, models_dir)
+        return relaxed, "relaxed"
+    shutil.rmtree(relaxed_dir)
+    return models, "default"
+
+
+#: A radial camera whose focal length lands this far from the prior (either way) is suspect.
+FOCAL_PRIOR_RATIO = 2.0
+#: ... and so is one whose radial parameter is larger than this.
+MAX_PLAUSIBLE_RADIAL = 0.5
+
+
+def radial_model_is_suspect(models: list, count: int) -> bool:
+    """Whether a ``SIMPLE_RADIAL`` mapping of ``count`` photos without a focal-length prior may
+    have gone wrong: it leaves photos out, or a camera's focal length is more than
+    :data:`FOCAL_PRIOR_RATIO` times off COLMAP's guess (1.2 x the image's long side), or its
+    radial distortion is implausibly strong. (On the dino's narrow lens the wrong radial model
+    had a focal length of 180 px for a guess of 768.)"""
+    if not _registers_all(models, count):
+        return True
+    for camera in models[0].cameras.values():
+        guess = 1.2 * max(camera.width, camera.height)
+        ratio = camera.mean_focal_length() / guess
+        radial = abs(float(camera.params[-1])) if camera.model.name == "SIMPLE_RADIAL" else 0.0
+        if not (1 / FOCAL_PRIOR_RATIO <= ratio <= FOCAL_PRIOR_RATIO) or radial > MAX_PLAUSIBLE_RADIAL:
+            return True
+    return False
+
+
+def map_images(database: Path, folder: ImageFolder, sfm_dir: Path, options: SfmOptions,
+               mapper: str = "incremental") -> tuple[list, str, str]:
+    """Mapping (``mapper``) with the chosen camera model; ``(models largest first, model name,
+    thresholds)`` (see :func:`mapped_with_thresholds`).
+
+    With ``camera_model="auto"`` and photos without an EXIF focal length, where the
+    ``SIMPLE_RADIAL`` model is suspect (:func:`radial_model_is_suspect`), the mapper runs again on
+    the same features and matches with ``SIMPLE_PINHOLE`` cameras, and the run whose largest
+    model registers more images, then explains more image observations, wins. (Without a
+    focal-length prior, with narrow lenses, the distortion parameter can absorb a wrong focal
+    length and lead the radial run into a consistent-looking but wrong model with few points.)
+    Photos whose EXIF gives the focal length are mapped with ``SIMPLE_RADIAL`` alone.
     """
     first = first_camera_model(options)
-    models = mapper_models(mapper, database, folder.root, sfm_dir / "models", options)
-    if options.camera_model != "auto" or options.intrinsics is not None or focal_lengths_known(database):
-        return models, first
+    models, thresholds = mapped_with_thresholds(mapper, database, folder, sfm_dir / "models", options)
+    if (options.camera_model != "auto" or options.intrinsics is not None or focal_lengths_known(database)
+            or not radial_model_is_suspect(models, len(folder.names))):
+        return models, first, thresholds
     retry_db = sfm_dir / "database_pinhole.db"
     shutil.copyfile(database, retry_db)
     set_camera_model(retry_db, AUTO_SECOND_MODEL)
-    retry = mapper_models(mapper, retry_db, folder.root, sfm_dir / "models_pinhole", options)
+    retry, retry_thresholds = mapped_with_thresholds(mapper, retry_db, folder, sfm_dir / "models_pinhole", options)
     if _model_quality(retry) > _model_quality(models):
         shutil.move(retry_db, database)
         shutil.rmtree(sfm_dir / "models")
         shutil.move(sfm_dir / "models_pinhole", sfm_dir / "models")
-        return retry, AUTO_SECOND_MODEL
+        return retry, AUTO_SECOND_MODEL, retry_thresholds
     retry_db.unlink()
     shutil.rmtree(sfm_dir / "models_pinhole")
-    return models, first
+    return models, first, thresholds
 
 
 def _poses(reconstruction) -> dict[int, tuple[np.ndarray, np.ndarray]]:
@@ -324,3 +376,55 @@ def _with_poses(poses: dict, cameras: dict, names: dict):
         image = pycolmap.Image(name=names[image_id], camera_id=cameras[image_id].camera_id, image_id=image_id)
         rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(pycolmap.Rotation3d(rotation), translation))
     return rec
+
+
+#: A camera's principal point is freed only where at least this many registered photos share it.
+MIN_IMAGES_FOR_PRINCIPAL_POINT = 8
+#: ... and the freed principal point is kept only where it moves less than this share of the
+#: image's width and height (a narrow lens lets it trade off against the rotations instead).
+MAX_PRINCIPAL_POINT_SHIFT = 0.05
+
+
+def refine_principal_points(reconstruction, options: SfmOptions):
+    """``(model, record)``: a last bundle adjustment of ``reconstruction`` that refines the
+    principal points too, where every camera is shared by at least
+    :data:`MIN_IMAGES_FOR_PRINCIPAL_POINT` registered photos and none moves by more than
+    :data:`MAX_PRINCIPAL_POINT_SHIFT` of its image; otherwise ``reconstruction`` as it was.
+
+    COLMAP keeps the principal point at the image centre; real lenses put it some pixels off, and
+    the rotations then take up the difference: on castle-P19 (the true principal point 15 and 17
+    px off the centre of a 3072 x 2048 photo) freeing it takes the median rotation error from
+    0.70 to 0.17 degrees and the camera centres from 11.8 to 4.0 cm (docs/reconstruct.md).
+    """
+    import pycolmap
+
+    record = {"refined": False}
+    if options.intrinsics is not None:
+        return reconstruction, record | {"reason": "intrinsics given"}
+    per_camera: dict[int, int] = {}
+    for image in reconstruction.images.values():
+        if image.has_pose:
+            per_camera[image.camera_id] = per_camera.get(image.camera_id, 0) + 1
+    if min(per_camera.values(), default=0) < MIN_IMAGES_FOR_PRINCIPAL_POINT:
+        return reconstruction, record | {"reason": f"a camera is shared by fewer than {MIN_IMAGES_FOR_PRINCIPAL_POINT} photos"}
+    trial = pycolmap.Reconstruction(reconstruction)
+    adjustment = pycolmap.BundleAdjustmentOptions()
+    adjustment.refine_principal_point = True
+    adjustment.print_summary = False
+    config = pycolmap.BundleAdjustmentConfig()
+    for image_id in trial.reg_image_ids():
+        config.add_image(image_id)
+    config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    # the adjuster itself, not pycolmap.bundle_adjustment, which resets COLMAP's log level
+    pycolmap.create_default_bundle_adjuster(adjustment, config, trial).solve()
+    shift = 0.0
+    for camera_id, camera in trial.cameras.items():
+        if camera_id not in per_camera:
+            continue
+        before = reconstruction.cameras[camera_id]
+        shift = max(shift, abs(camera.principal_point_x - before.principal_point_x) / camera.width,
+                    abs(camera.principal_point_y - before.principal_point_y) / camera.height)
+    record["principal_point_shift"] = round(shift, 5)
+    if shift > MAX_PRINCIPAL_POINT_SHIFT:
+        return reconstruction, record | {"reason": f"the principal point moved by {shift:.1%} of the image"}
+    return trial, record | {"refined": True}

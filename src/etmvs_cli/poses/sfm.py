@@ -30,18 +30,33 @@ import numpy as np
 
 from etmvs_cli.errors import ReconstructionError
 from etmvs_cli.poses.colmap import colmap_logging
-from etmvs_cli.poses.features import extract_features, match_pairs, read_descriptors, verified_pairs
+from etmvs_cli.poses.features import (
+    camera_groups,
+    extract_features,
+    match_pairs,
+    read_descriptors,
+    share_cameras,
+    verified_pairs,
+)
 from etmvs_cli.poses.images import MIN_IMAGES, ImageFolder, scan_images, upright_folder
-from etmvs_cli.poses.mapping import choose_mapper, continue_mapping, map_images, merge_models
+from etmvs_cli.poses.mapping import (
+    choose_mapper,
+    continue_mapping,
+    map_images,
+    merge_models,
+    refine_principal_points,
+)
 from etmvs_cli.poses.options import SfmOptions
 from etmvs_cli.poses.pairs import candidate_pairs, choose_matcher
 
 #: The steps of a run, in order (``upright`` only where a photo's EXIF orientation turns it).
 #: ``guided`` (a second, guided matching pass over the pairs of the images the first model left
 #: out, then the model grown) only where the first model leaves images out.
-#: ``georeference``: the model turned upright and, where GPS allows, put in metres
+#: ``refinement``: a last bundle adjustment that frees the principal points
+#: (:func:`etmvs_cli.poses.mapping.refine_principal_points`). ``georeference``: the model turned upright and, where GPS allows, put in metres
 #: (:mod:`etmvs_cli.poses.georeference`).
-SFM_STEPS = ("upright", "features", "matching", "mapping", "guided", "merging", "georeference", "undistortion")
+SFM_STEPS = ("upright", "features", "matching", "mapping", "guided", "merging", "refinement", "georeference",
+             "undistortion")
 
 
 #: GPS sets the scale only where its relative 1-sigma uncertainty is below this: with phone GPS
@@ -61,7 +76,10 @@ class SfmResult:
     and ``matched_pairs`` with verified matches in the end;
     ``focal_lengths`` of the kept model's cameras; ``model_dir``/``image_dir``: the undistorted
     pinhole model and images; ``mask_dir``: their undistorted masks (``NAME.png``), with
-    ``masked`` photos having one; ``georeference``: what turned and scaled the model (its
+    ``masked`` photos having one; ``peak_threshold`` and ``thresholds`` (of the mapper):
+    ``default`` or the lower ones for weak data (:func:`etmvs_cli.poses.features.extract_features`,
+    :func:`etmvs_cli.poses.mapping.map_images`); ``refinement``: whether the principal points were
+    freed (:func:`etmvs_cli.poses.mapping.refine_principal_points`); ``georeference``: what turned and scaled the model (its
     record) and ``notes`` for the user; ``seconds``: per step.
     """
 
@@ -86,6 +104,9 @@ class SfmResult:
     masked: int = 0
     georeference: dict = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
+    peak_threshold: str = "default"
+    thresholds: str = "default"
+    refinement: dict = field(default_factory=dict)
 
     def to_json(self) -> dict:
         return {
@@ -105,6 +126,9 @@ class SfmResult:
             "focal_lengths": [round(f, 3) for f in self.focal_lengths],
             **({"masked_photos": self.masked} if self.mask_dir is not None else {}),
             "georeference": self.georeference,
+            "peak_threshold": self.peak_threshold,
+            "mapper_thresholds": self.thresholds,
+            "principal_point_refinement": self.refinement,
             "seconds": {k: round(v, 3) for k, v in self.seconds.items()},
         }
 
@@ -236,15 +260,16 @@ def run_sfm(
             done("upright")
         step("features")
         mask_dir = write_extraction_masks(masks, folder, sfm_dir / "masks") if masks else None
-        extract_features(folder, database, options, mask_dir)
+        peak_threshold = extract_features(folder, database, options, mask_dir)
         done("features")
         step("matching")
         pairs = candidate_pairs(matcher, folder.names, options, lambda: read_descriptors(database, folder.names))
         match_pairs(database, folder.names, pairs, options, options.guided == "always", pair_file)
         guided_count = len(pairs) if options.guided == "always" else 0
+        share_cameras(database, camera_groups(options, folder))
         done("matching")
         step("mapping")
-        models, camera_model = map_images(database, folder, sfm_dir, options, mapper)
+        models, camera_model, thresholds = map_images(database, folder, sfm_dir, options, mapper)
         done("mapping")
         registered = _registered_names(models[0]) if models else set()
         guided_pairs = [(i, j) for i, j in pairs if not {folder.names[i], folder.names[j]} <= registered]
@@ -255,7 +280,7 @@ def run_sfm(
             if len(registered) >= MIN_IMAGES:
                 models[0] = continue_mapping(models[0], database, folder.root, sfm_dir / "grown", options)
             else:
-                models, camera_model = map_images(database, folder, sfm_dir, options, mapper)
+                models, camera_model, thresholds = map_images(database, folder, sfm_dir, options, mapper)
             done("guided")
         if not models or models[0].num_reg_images() < MIN_IMAGES:
             best = models[0].num_reg_images() if models else 0
@@ -269,6 +294,9 @@ def run_sfm(
         if options.merge_models and len(models) > 1:
             kept, joined = merge_models(models, database, folder.root, sfm_dir / "merged", options)
         done("merging")
+        step("refinement")
+        kept, refinement = refine_principal_points(kept, options)
+        done("refinement")
         step("georeference")
         oriented = orient_model(kept, photo_dir, options)
         done("georeference")
@@ -305,4 +333,7 @@ def run_sfm(
         masked=masked,
         georeference=oriented.record,
         notes=list(oriented.notes),
+        peak_threshold=peak_threshold,
+        thresholds=thresholds,
+        refinement=refinement,
     )
