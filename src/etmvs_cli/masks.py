@@ -77,6 +77,21 @@ def turn_like_photo(mask: np.ndarray, orientation: int) -> np.ndarray:
     return mask if turn is None else np.ascontiguousarray(turn(mask))
 
 
+def _decode(path: Path) -> np.ndarray:
+    """(H, W) uint8 grey pixels of the mask at ``path``, as stored; :class:`InputError` naming it
+    where it does not decode."""
+    grey = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE | cv2.IMREAD_IGNORE_ORIENTATION)
+    if grey is None or grey.size == 0:
+        raise InputError("cannot read mask (not an image OpenCV decodes)", path)
+    return grey
+
+
+def _kept(keep: np.ndarray, path: Path) -> np.ndarray:
+    if not keep.any():
+        raise InputError("mask keeps no pixel (all black); white marks what to keep", path)
+    return keep
+
+
 def read_mask(path: str | Path, stored_size: tuple[int, int], orientation: int = 1) -> np.ndarray:
     """(H, W) bool (True = keep) mask of a photo stored as ``stored_size`` ``(width, height)``,
     turned upright by the photo's EXIF ``orientation``.
@@ -85,9 +100,7 @@ def read_mask(path: str | Path, stored_size: tuple[int, int], orientation: int =
     its photo (stored or upright), or keeps no pixel.
     """
     path = Path(path)
-    grey = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE | cv2.IMREAD_IGNORE_ORIENTATION)
-    if grey is None or grey.size == 0:
-        raise InputError("cannot read mask (not an image OpenCV decodes)", path)
+    grey = _decode(path)
     width, height = stored_size
     turned = int(orientation) in (5, 6, 7, 8)
     upright_size = (height, width) if turned else (width, height)
@@ -98,9 +111,7 @@ def read_mask(path: str | Path, stored_size: tuple[int, int], orientation: int =
         keep = grey > KEEP_ABOVE
     else:
         raise InputError(f"mask is {size[0]} x {size[1]} but its photo is {width} x {height}", path)
-    if not keep.any():
-        raise InputError("mask keeps no pixel (all black); white marks what to keep", path)
-    return keep
+    return _kept(keep, path)
 
 
 def write_mask(path: str | Path, keep: np.ndarray) -> None:
@@ -114,10 +125,10 @@ def load_mask(path: str | Path, size: tuple[int, int] | None = None) -> np.ndarr
     """(H, W) bool mask written by :func:`write_mask` (or any mask) for an image of ``size``
     ``(width, height)`` (None: any size); :class:`InputError` naming it for another size, an
     unreadable file or a mask that keeps nothing."""
-    if size is None:
-        grey = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE | cv2.IMREAD_IGNORE_ORIENTATION)
-        size = (0, 0) if grey is None else (grey.shape[1], grey.shape[0])
-    return read_mask(path, size, orientation=1)
+    if size is not None:
+        return read_mask(path, size)
+    path = Path(path)
+    return _kept(_decode(path) > KEEP_ABOVE, path)
 
 
 def resize_mask(keep: np.ndarray, height: int, width: int) -> np.ndarray:

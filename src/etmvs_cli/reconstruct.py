@@ -258,6 +258,7 @@ class _Run:
     summary: dict
     overwrite_depth: bool = False
     folder: object = None  # the scanned photos (sfm.ImageFolder), once checked
+    masks: dict | None = None  # their masks (sfm.read_photo_masks), once checked
     frames_seconds: float = 0.0  # choosing a video's frames
 
     def save(self) -> None:
@@ -311,7 +312,7 @@ def _run_poses(run: _Run) -> dict:
     def on_step(name: str) -> None:
         run.progress.update("poses", done=steps.index(name), total=len(steps), note=name)
 
-    result = run_sfm(folder.root, run.ws.sfm_dir, sfm_options, on_step=on_step, folder=folder)
+    result = run_sfm(folder.root, run.ws.sfm_dir, sfm_options, on_step=on_step, folder=folder, masks=run.masks)
     model = read_colmap_model(result.model_dir, result.image_dir, source="sfm")
     model.mask_dir = result.mask_dir
     model.save(run.ws.poses_path)
@@ -340,7 +341,10 @@ def _choose_frames(run: _Run, steps: list[str]):
 
     run.progress.update("poses", done=0, total=len(steps), note="frames")
     started = time.perf_counter()
-    selection = extract_frames(run.images_dir, run.ws.frames_dir, run.options.frames)
+    selection = extract_frames(run.images_dir, run.ws.frames_dir, run.options.frames,
+                               progress=lambda done, total: run.progress.update(
+                                   "poses", note=f"frames: {done:,} of {total:,} decoded" if total else
+                                   f"frames: {done:,} decoded"))
     run.frames_seconds = time.perf_counter() - started
     if selection.still_skipped:
         run.progress.note(f"poses: {selection.still_skipped} stretch(es) of the video where the camera stood still "
@@ -417,7 +421,8 @@ def _run_fusion(run: _Run) -> dict:
     run.progress.begin("fusion", None)
     options.validate()
     result = fuse_workspace(run.ws.depth_dir, run.ws.cloud_path, options,
-                            progress=lambda done, total, _stats: run.progress.update("fusion", done=done, total=total))
+                            progress=lambda done, total, _stats: run.progress.update("fusion", done=done, total=total),
+                            comments=_frame_comments(run))
     points = int(len(result.points))
     if result.outside_masks:
         run.progress.note(f"fusion: {result.outside_masks:,} points outside the masks left out")
@@ -425,7 +430,6 @@ def _run_fusion(run: _Run) -> dict:
     for note in notes:
         run.progress.note(note)
     run.summary.update(points=points)
-    _comment_frame(run, run.ws.cloud_path)
     run.summary.setdefault("outputs", {})["cloud"] = run.ws.relative(run.ws.cloud_path)
     if write_cloud_preview(run.ws.depth_dir, result.points, result.colors, run.ws.cloud_preview_path):
         run.summary["outputs"]["cloud_preview"] = run.ws.relative(run.ws.cloud_preview_path)
@@ -440,7 +444,11 @@ def _run_mesh(run: _Run) -> dict:
     run.progress.begin("mesh", 1)
     result = mesh_from_ply(run.ws.cloud_path, run.ws.mesh_path, run.options.mesh.mesher_options(),
                            masks=depth_mask_views(run.ws.depth_dir))
-    _comment_frame(run, run.ws.mesh_path)
+    comments = _frame_comments(run)
+    if comments:  # open3d writes the mesh without them
+        from etmvs_cli.io.ply import add_ply_comments
+
+        add_ply_comments(run.ws.mesh_path, comments)
     run.progress.update("mesh", done=1, total=1)
     details = {"vertices": int(result.num_vertices), "faces": int(result.num_triangles),
                "stray_points": int(result.stray_points), "clean": result.clean}
@@ -452,13 +460,11 @@ def _run_mesh(run: _Run) -> dict:
     return details
 
 
-def _comment_frame(run: _Run, ply_path: Path) -> None:
-    """Say in the PLY's header which frame its coordinates are in (the poses' georeference)."""
-    from etmvs_cli.io.ply import add_ply_comments
+def _frame_comments(run: _Run) -> list[str]:
+    """PLY header comments that say which frame the coordinates are in (the poses' georeference)."""
     from etmvs_cli.poses.georeference import describe_frame
 
-    if run.summary.get("georeference"):
-        add_ply_comments(ply_path, describe_frame(run.summary["georeference"]))
+    return describe_frame(run.summary["georeference"]) if run.summary.get("georeference") else []
 
 
 def _run_model(run: _Run) -> dict:
@@ -675,7 +681,7 @@ def _validate_before_running(run: _Run, stages: list[str], from_stage: str | Non
         if run.options.sfm.masks is not None:
             from etmvs_cli.poses.sfm import read_photo_masks
 
-            read_photo_masks(run.folder, run.options.sfm)  # a missing or wrong mask fails before anything is written
+            run.masks = read_photo_masks(run.folder, run.options.sfm)  # a wrong mask fails before anything is written
         if run.options.sfm.georeference == "gps":
             from etmvs_cli.poses.georeference import read_gps_folder
 

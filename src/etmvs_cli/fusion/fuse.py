@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from functools import partial
 from pathlib import Path
@@ -300,8 +300,10 @@ def fuse_workspace(
     out_ply: str | Path,
     options: FusionOptions | None = None,
     progress: ProgressCallback | None = None,
+    comments: Sequence[str] = (),
 ) -> FusionResult:
-    """Fuse a workspace into ``out_ply`` (binary PLY: x, y, z, normals, red, green, blue).
+    """Fuse a workspace into ``out_ply`` (binary PLY: x, y, z, normals, red, green, blue; with
+    ``comments`` in its header).
 
     Also writes ``<stem>.stats.json`` beside it (unless ``options.write_stats`` is off) and, with
     ``options.save_masks``, ``<stem>_masks/%08d_{photo,geo,final}.png``. Raises
@@ -317,42 +319,46 @@ def fuse_workspace(
     cloud = fuse_cloud(workspace, options, progress=progress, mask_dir=mask_dir)
     if cloud.num_points == 0:
         raise EmptyResultError(explain_empty(cloud.views, options))
-    points, colors, normals, outside = _inside_masks(cloud, workspace, options)
+    keep = _inside_masks(cloud, workspace, options)
+    points, colors, normals = cloud.points, cloud.colors, cloud.normals
+    if keep is not None:
+        points, colors = points[keep], colors[keep]
+        normals = None if normals is None else normals[keep]
+    outside = None if keep is None else int((~keep).sum())
     fused_at = time.perf_counter()
     if options.normals == "open3d":
-        normals = estimate_normals(points, cloud.viewpoints if outside is None else cloud.viewpoints[outside[1]],
-                                   options.normal_neighbours)
+        viewpoints = cloud.viewpoints if keep is None else cloud.viewpoints[keep]
+        normals = estimate_normals(points, viewpoints, options.normal_neighbours)
     normals_at = time.perf_counter()
-    write_ply(out_ply, points, colors=colors, normals=normals)
+    write_ply(out_ply, points, colors=colors, normals=normals, comments=comments)
     written_at = time.perf_counter()
     seconds = {"fusion": fused_at - started, "normals": normals_at - fused_at,
                "write": written_at - normals_at, "total": written_at - started}
     if stats_path is not None:
         document = _stats_document(workspace, out_ply, cloud, options, seconds)
         if outside is not None:
-            document.update(num_points=len(points), outside_masks=outside[0])
+            document.update(num_points=len(points), outside_masks=outside)
         write_text_atomic(stats_path, json.dumps(document, indent=2) + "\n")
     _remove_stale_temporaries(out_ply, stats_path, mask_dir)  # those of a view worker killed in this run
     return FusionResult(ply_path=out_ply, stats_path=stats_path, mask_dir=mask_dir, views=cloud.views,
                         points=points, colors=colors, normals=normals, seconds=seconds,
-                        outside_masks=None if outside is None else outside[0])
+                        outside_masks=outside)
 
 
-def _inside_masks(cloud: FusedCloud, workspace: str | Path, options: FusionOptions):
-    """The cloud's points, colours and normals that no view's mask leaves out, and ``None`` where
-    the workspace has no masks, else ``(how many were left out, (N,) bool kept)``. Raises
-    :class:`EmptyResultError` when the masks leave out every point."""
+def _inside_masks(cloud: FusedCloud, workspace: str | Path, options: FusionOptions) -> np.ndarray | None:
+    """(N,) bool: the cloud's points that no view's mask leaves out (:func:`etmvs_cli.masks.carve`);
+    ``None`` where the workspace has no masks. Raises :class:`EmptyResultError` when the masks
+    leave out every point."""
     from etmvs_cli.masks import carve, depth_mask_views
 
     views = depth_mask_views(workspace, options.masks)
     if not views:
-        return cloud.points, cloud.colors, cloud.normals, None
+        return None
     keep = carve(cloud.points, views)
     if not keep.any():
         raise EmptyResultError(f"all {cloud.num_points:,} fused points fall outside the masks of "
                                f"{len(views)} view(s); check that the masks are white on the object")
-    normals = None if cloud.normals is None else cloud.normals[keep]
-    return cloud.points[keep], cloud.colors[keep], normals, (int((~keep).sum()), keep)
+    return keep
 
 
 def _remove_stale_temporaries(out_ply: Path, stats_path: Path | None, mask_dir: Path | None) -> None:

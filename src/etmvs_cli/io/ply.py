@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import shutil
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -22,8 +23,10 @@ def write_ply(
     points: np.ndarray,
     colors: np.ndarray | None = None,
     normals: np.ndarray | None = None,
+    comments: Sequence[str] = (),
 ) -> None:
-    """Write points (N, 3), optional colours (N, 3) uint8 and normals (N, 3), atomically."""
+    """Write points (N, 3), optional colours (N, 3) uint8 and normals (N, 3), with ``comments``
+    in the header (one line each), atomically."""
     points = np.asarray(points, dtype=np.float32).reshape(-1, 3)
     fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
     if normals is not None:
@@ -39,13 +42,18 @@ def write_ply(
         colors = np.asarray(colors, dtype=np.uint8).reshape(-1, 3)
         vertex["red"], vertex["green"], vertex["blue"] = colors.T
     type_names = {"<f4": "float", "u1": "uchar"}
-    header = ["ply", "format binary_little_endian 1.0", f"element vertex {len(points)}"]
+    header = ["ply", "format binary_little_endian 1.0", *_comment_lines(comments), f"element vertex {len(points)}"]
     header += [f"property {type_names[t]} {name}" for name, t in fields]
     header += ["end_header", ""]
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as fh:
             fh.write("\n".join(header).encode("ascii"))
             fh.write(vertex.tobytes())
+
+
+def _comment_lines(comments: Sequence[str]) -> list[str]:
+    """``comment`` header lines: each on one line, in ASCII (others become ``?``)."""
+    return [f"comment {' '.join(c.split())}".encode("ascii", "replace").decode("ascii") for c in comments]
 
 
 def add_ply_comments(path: str | Path, comments: list[str]) -> None:
@@ -58,7 +66,7 @@ def add_ply_comments(path: str | Path, comments: list[str]) -> None:
         start = head.find(b"\n", head.find(b"format")) + 1
         if end < 0 or start <= 0 or not head.startswith(b"ply"):
             raise InputError("not a PLY file (no header)", path)
-        lines = b"".join(f"comment {' '.join(c.split())}\n".encode("ascii", "replace") for c in comments)
+        lines = "".join(f"{line}\n" for line in _comment_lines(comments)).encode("ascii")
         with atomic_path(path) as tmp:
             with open(tmp, "wb") as target:
                 target.write(head[:start] + lines + head[start:])

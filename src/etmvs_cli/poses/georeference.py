@@ -73,6 +73,10 @@ _WGS84_F = 1.0 / 298.257223563
 _WGS84_E2 = _WGS84_F * (2.0 - _WGS84_F)
 
 _Z = np.array([0.0, 0.0, 1.0])
+#: GPS sets the scale only where its relative 1-sigma uncertainty is at most this: with phone GPS
+#: as coarse as the spread of the cameras the estimate is biased upwards, and above about 0.17 a
+#: scale two or three times too large can pass as "known to 25 %".
+MAX_SCALE_UNCERTAINTY = 0.15
 #: Below this length of the mean of the cameras' unit ups (1 when all agree) the cameras are
 #: rolled all round the object and give no "up".
 MIN_UP_AGREEMENT = 0.3
@@ -497,7 +501,7 @@ def georeference(
     mode: str = "auto",
     scale_distance: tuple[str, str, float] | None = None,
     min_gps: int = 3,
-    max_scale_uncertainty: float = 0.25,
+    max_scale_uncertainty: float = MAX_SCALE_UNCERTAINTY,
     default_accuracy_m: float = DEFAULT_GPS_ACCURACY_M,
 ) -> Georeference:
     """Level a model by its cameras' up and, where GPS allows, put it in ENU metres.

@@ -53,16 +53,10 @@ from etmvs_cli.poses.pairs import candidate_pairs, choose_matcher
 #: ``guided`` (a second, guided matching pass over the pairs of the images the first model left
 #: out, then the model grown) only where the first model leaves images out.
 #: ``refinement``: a last bundle adjustment that frees the principal points
-#: (:func:`etmvs_cli.poses.mapping.refine_principal_points`). ``georeference``: the model turned upright and, where GPS allows, put in metres
-#: (:mod:`etmvs_cli.poses.georeference`).
+#: (:func:`etmvs_cli.poses.mapping.refine_principal_points`). ``georeference``: the model turned
+#: upright and, where GPS allows, put in metres (:mod:`etmvs_cli.poses.georeference`).
 SFM_STEPS = ("upright", "features", "matching", "mapping", "guided", "merging", "refinement", "georeference",
              "undistortion")
-
-
-#: GPS sets the scale only where its relative 1-sigma uncertainty is below this: with phone GPS
-#: as coarse as the spread of the cameras the estimate is biased upwards, and above about 0.17 a
-#: scale two or three times too large can pass as "known to 25 %".
-MAX_SCALE_UNCERTAINTY = 0.15
 
 
 @dataclass
@@ -201,8 +195,7 @@ def orient_model(reconstruction, photo_dir: Path, options: SfmOptions):
     names = [image.name for image in images]
     poses = np.stack([image.cam_from_world().matrix() for image in images])
     gps = read_gps_folder(photo_dir, names) if options.georeference != "none" else {}
-    result = georeference(names, poses[:, :, :3], poses[:, :, 3], gps, options.georeference, options.scale_distance,
-                          max_scale_uncertainty=MAX_SCALE_UNCERTAINTY)
+    result = georeference(names, poses[:, :, :3], poses[:, :, 3], gps, options.georeference, options.scale_distance)
     similarity = result.similarity
     reconstruction.transform(pycolmap.Sim3d(similarity.scale, pycolmap.Rotation3d(similarity.rotation),
                                             similarity.translation))
@@ -226,18 +219,21 @@ def run_sfm(
     options: SfmOptions | None = None,
     on_step: Callable[[str], None] | None = None,
     folder: ImageFolder | None = None,
+    masks: dict[str, np.ndarray] | None = None,
 ) -> SfmResult:
     """Poses for the photos of ``image_dir``, written under ``sfm_dir`` (see the module doc).
 
-    ``on_step(name)`` is called as each step of :data:`SFM_STEPS` begins. Raises
-    :class:`InputError` for unusable input and :class:`ReconstructionError` when fewer than 3
-    images register.
+    ``on_step(name)`` is called as each step of :data:`SFM_STEPS` begins. ``folder`` and
+    ``masks`` (:func:`read_photo_masks`), where the caller has checked them already, are not read
+    again. Raises :class:`InputError` for unusable input and :class:`ReconstructionError` when
+    fewer than 3 images register.
     """
     options = options or SfmOptions()
     options.validate()
     folder = folder or scan_images(image_dir)
     photo_dir = folder.root  # the photos as given, with their EXIF (GPS)
-    masks = read_photo_masks(folder, options) if options.masks is not None else {}
+    if masks is None:
+        masks = read_photo_masks(folder, options) if options.masks is not None else {}
     sfm_dir = Path(sfm_dir)
     database = sfm_dir / "database.db"
     matcher = choose_matcher(options, folder.names)
