@@ -11,9 +11,13 @@ a Middlebury ``*_par.txt`` beside the photos (the dino; centre errors in % of th
 Strecha's ``gt_dense_cameras/NAME.camera`` files beside the ``images/`` folder (castle-P19;
 metric, centre errors in cm), or ``--gt`` naming such a file or folder.
 
+Ours runs as ``etmvs reconstruct`` runs it: the pinhole model is written but not the undistorted
+photos, which the views stage makes as it writes each view (stock pycolmap does not undistort
+either); ``--undistort-images`` adds them, as ``etmvs sfm`` writes them.
+
     python benchmarks/bench_sfm.py [--images DIR] [--gt PATH] [--rounds N] [--threads N] [--seed S]
         [--no-baseline] [--known-intrinsics] [--guided G] [--matcher M] [--mapper M]
-        [--camera-model C] [--max-image-size PX] [--settings]
+        [--camera-model C] [--max-image-size PX] [--settings] [--undistort-images]
 
 ``--settings`` runs ours once with each of the settings that decide what registers (guided
 matching never / auto / always, camera model auto / SIMPLE_RADIAL / SIMPLE_PINHOLE, incremental /
@@ -108,13 +112,13 @@ def stock_pycolmap(image_dir: Path, names: list[str], work: Path, threads: int, 
     return best, time.perf_counter() - started, steps
 
 
-def ours(image_dir: Path, folder, work: Path, options: SfmOptions):
+def ours(image_dir: Path, folder, work: Path, options: SfmOptions, undistort_images: bool = False):
     """``(result or None, seconds)`` of one ``run_sfm``; ``None`` where fewer than 3 register."""
     if work.exists():
         shutil.rmtree(work)
     started = time.perf_counter()
     try:
-        result = run_sfm(image_dir, work, options, folder=folder)
+        result = run_sfm(image_dir, work, options, folder=folder, undistort_images=undistort_images)
     except ReconstructionError as exc:
         print(f"  ours: {exc}")
         result = None
@@ -208,6 +212,7 @@ def main() -> None:
     parser.add_argument("--no-baseline", action="store_true")
     parser.add_argument("--known-intrinsics", action="store_true", help="give the mapper the calibrated K")
     parser.add_argument("--settings", action="store_true", help="what each registration setting buys")
+    parser.add_argument("--undistort-images", action="store_true", help="ours writes the undistorted photos too")
     args = parser.parse_args()
 
     if not args.images.is_dir():
@@ -232,7 +237,7 @@ def main() -> None:
             return
         ratios, first, ours_figures, stock_figures = [], None, [], []
         for round_index in range(args.rounds):
-            result, seconds = ours(args.images, folder, work / "ours", options)
+            result, seconds = ours(args.images, folder, work / "ours", options, args.undistort_images)
             print(f"round {round_index + 1} etmvs:    {describe(result, seconds)}", flush=True)
             if result is not None and truth:
                 errors = errors_against(truth, result)

@@ -186,3 +186,73 @@ def test_sfm_on_photos_that_do_not_overlap(tmp_path):
     write_noise_images(tmp_path / "noise", 4, seed=3)
     with pytest.raises(ReconstructionError, match="registered 0 of 4"):
         run_sfm(tmp_path / "noise", tmp_path / "sfm", SfmOptions(num_threads=1))
+
+
+@pytest.mark.slow
+def test_undistorted_output_is_pycolmaps(dino_sfm, tmp_path):
+    """``sfm/undistorted`` (our remap tables) against pycolmap's undistortion of the same model
+    and photos: the same pinhole cameras and 2D points, images within one grey level."""
+    import pycolmap
+
+    result, out, photos = dino_sfm
+    pycolmap.undistort_images(tmp_path / "theirs", out / "sparse", photos)
+    ours, theirs = pycolmap.Reconstruction(result.model_dir), pycolmap.Reconstruction(tmp_path / "theirs" / "sparse")
+    assert set(ours.cameras) == set(theirs.cameras)
+    for camera_id, camera in theirs.cameras.items():
+        assert (ours.cameras[camera_id].model, ours.cameras[camera_id].width, ours.cameras[camera_id].height) == \
+            (camera.model, camera.width, camera.height)
+        np.testing.assert_allclose(ours.cameras[camera_id].params, camera.params, rtol=1e-12)
+    for image_id, image in theirs.images.items():
+        np.testing.assert_allclose([p.xy for p in ours.images[image_id].points2D], [p.xy for p in image.points2D],
+                                   atol=1e-6)
+    for name in SUBSET:
+        mine = cv2.imread(str(result.image_dir / name)).astype(int)
+        reference = cv2.imread(str(tmp_path / "theirs" / "images" / name)).astype(int)
+        assert mine.shape == reference.shape
+        difference = np.abs(mine - reference)
+        assert difference.max() <= 1 and (difference == 0).mean() > 0.99
+
+
+@pytest.mark.slow
+def test_image_ids_follow_the_names_whatever_the_threads_do(dino_dir, tmp_path):
+    """Extraction on two threads imports the photos in the order they finish; the database is
+    renumbered to name order, and then equals one whose photos were imported first."""
+    import pycolmap
+
+    from etmvs_cli.poses.features import WEAK_TEXTURE_PEAK_THRESHOLD, extract_features
+
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    for name in SUBSET:
+        shutil.copy(dino_dir / name, photos / name)
+    options = SfmOptions(max_image_size=320, max_features=500, num_threads=2)
+    threshold = extract_features(scan_images(photos), tmp_path / "ours.db", options)
+    reference = tmp_path / "imported.db"
+    pycolmap.Database.open(reference).close()
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = "SIMPLE_RADIAL"
+    pycolmap.import_images(reference, photos, camera_mode=pycolmap.CameraMode.PER_IMAGE, image_names=SUBSET,
+                           options=reader)
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.max_image_size, extraction.num_threads, extraction.sift.max_num_features = 320, 1, 500
+    if threshold == "weak texture":
+        extraction.sift.peak_threshold = WEAK_TEXTURE_PEAK_THRESHOLD
+    pycolmap.extract_features(reference, photos, image_names=SUBSET, reader_options=reader,
+                              extraction_options=extraction, device=pycolmap.Device.cpu)
+
+    def contents(path):
+        db = pycolmap.Database.open(path)
+        try:
+            images = sorted((i.image_id, i.name, i.camera_id, i.frame_id) for i in db.read_all_images())
+            cameras = sorted((c.camera_id, c.model.name, c.width, c.height, tuple(c.params)) for c in db.read_all_cameras())
+            frames = sorted(str(frame) for frame in db.read_all_frames())
+            keypoints = [db.read_keypoints(image_id) for image_id, *_ in images]
+        finally:
+            db.close()
+        return images, cameras, frames, keypoints
+
+    mine, theirs = contents(tmp_path / "ours.db"), contents(reference)
+    assert [name for _, name, _, _ in mine[0]] == SUBSET
+    assert mine[:3] == theirs[:3]
+    for a, b in zip(mine[3], theirs[3]):
+        np.testing.assert_array_equal(a, b)

@@ -15,7 +15,7 @@ from etmvs_cli.io.mvsnet import read_cam, read_pair
 from etmvs_cli.poses.colmap import read_colmap_model, reconstruction_to_sparse_model
 from etmvs_cli.poses.known import detect_format, import_cams, import_colmap
 from etmvs_cli.poses.model import SparseModel
-from etmvs_cli.poses.scene_writer import SceneOptions
+from etmvs_cli.poses.scene_writer import SceneOptions, write_scene
 from etmvs_cli.reconstruct import import_into_workspace
 
 #: The data set README's tight bounding box of the dino.
@@ -167,6 +167,8 @@ def test_sparse_model_round_trip(tmp_path):
 
 
 def test_colmap_model_with_distortion_is_undistorted_on_import(tmp_path):
+    import pycolmap
+
     rec, _ = make_colmap_model(tmp_path, "SIMPLE_RADIAL", params=(500.0, 160.0, 120.0, -0.05))
     model_dir = tmp_path / "model"
     model_dir.mkdir()
@@ -174,18 +176,25 @@ def test_colmap_model_with_distortion_is_undistorted_on_import(tmp_path):
     images = tmp_path / "images"
     images.mkdir()
     rng = np.random.default_rng(1)
-    for name in ("a.png", "b.png", "c.png"):
-        cv2.imwrite(str(images / name), rng.integers(0, 255, (240, 320, 3), dtype=np.uint8))
+    for name in ("a.png", "b.png", "c.png"):  # smooth texture, so that JPEG keeps it to a grey level or two
+        noise = np.repeat(rng.integers(0, 255, (240, 320, 1), dtype=np.uint8), 3, axis=2)  # grey: JPEG halves colour
+        smooth = (cv2.GaussianBlur(noise, (0, 0), 2.0).astype(float) - 127) * 4 + 127
+        cv2.imwrite(str(images / name), np.clip(smooth, 0, 255).astype(np.uint8))
     with pytest.raises(InputError, match="lens distortion"):
         read_colmap_model(model_dir, images)
     model = import_colmap(model_dir, images, tmp_path / "work")
     assert model.names == ["a.png", "b.png", "c.png"]
-    assert model.image_dir == tmp_path / "work" / "undistorted" / "images"
+    # the photos stay where they are; the scene writer undistorts them as it writes the views
+    assert model.image_dir == images and model.lens_model == model_dir
+    pycolmap.undistort_images(tmp_path / "theirs", model_dir, images)
+    write_scene(model, tmp_path / "scene", SceneOptions(depth_range=(2.0, 6.0), jpeg_quality=100))
     for view in range(3):
         width, height = model.sizes[view]
-        image = cv2.imread(str(model.image_path(view)))
-        assert image.shape[:2] == (height, width)
         assert model.intrinsics[view][0, 1] == 0 and model.intrinsics[view][2, 2] == 1
+        scene_image = cv2.imread(str(tmp_path / "scene" / "images" / f"{view:08d}.jpg")).astype(int)
+        assert scene_image.shape[:2] == (height, width)
+        theirs = cv2.imread(str(tmp_path / "theirs" / "images" / model.names[view])).astype(int)
+        assert np.abs(scene_image - theirs).mean() < 2.0  # JPEG's loss; half a pixel off costs 6
     shutil.rmtree(images)
     images.mkdir()
     with pytest.raises(InputError, match="not in this folder"):

@@ -8,7 +8,8 @@ stored, and is turned with the photo by the photo's EXIF orientation (see
 :mod:`etmvs_cli.poses.images`); one already sized like the upright photo is taken as it is.
 
 How each stage uses them: feature extraction skips masked pixels (pycolmap's mask path); the
-masks are undistorted with the photos (:func:`undistort_mask`, the same mapping as the images);
+masks are undistorted with the photos (the nearest pixel through the photos' remap tables,
+:mod:`etmvs_cli.poses.undistortion`);
 the depth stage writes no depth where a mask is black; fusion and the mesh leave out what any
 view that sees it has masked (:func:`carve`: the visual hull of the masks).
 """
@@ -136,25 +137,6 @@ def resize_mask(keep: np.ndarray, height: int, width: int) -> np.ndarray:
     if keep.shape == (height, width):
         return keep
     return cv2.resize(keep.astype(np.uint8), (width, height), interpolation=cv2.INTER_NEAREST).astype(bool)
-
-
-def undistort_mask(keep: np.ndarray, camera, pinhole) -> np.ndarray:
-    """A mask (H, W) bool of a photo taken with ``camera`` (a ``pycolmap.Camera`` with any lens
-    model), resampled to the undistorted ``pinhole`` camera's image (nearest pixel), as pycolmap's
-    undistortion resamples the photo. Pixels that map outside the photo are masked.
-
-    Both cameras follow COLMAP's convention: pixel ``(i, j)`` spans ``[i, i + 1) x [j, j + 1)``.
-    """
-    width, height = int(pinhole.width), int(pinhole.height)
-    xs, ys = np.meshgrid(np.arange(width, dtype=np.float64) + 0.5, np.arange(height, dtype=np.float64) + 0.5)
-    rays = pinhole.cam_from_img(np.stack([xs.ravel(), ys.ravel()], axis=1))
-    rays = np.concatenate([rays, np.ones((len(rays), 1))], axis=1)
-    source = camera.img_from_cam(rays, check_cheirality=False) - 0.5
-    map_x = source[:, 0].reshape(height, width).astype(np.float32)
-    map_y = source[:, 1].reshape(height, width).astype(np.float32)
-    resampled = cv2.remap(keep.astype(np.uint8), map_x, map_y, interpolation=cv2.INTER_NEAREST,
-                          borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-    return resampled.astype(bool)
 
 
 @dataclass

@@ -312,9 +312,10 @@ def _run_poses(run: _Run) -> dict:
     def on_step(name: str) -> None:
         run.progress.update("poses", done=steps.index(name), total=len(steps), note=name)
 
-    result = run_sfm(folder.root, run.ws.sfm_dir, sfm_options, on_step=on_step, folder=folder, masks=run.masks)
+    result = run_sfm(folder.root, run.ws.sfm_dir, sfm_options, on_step=on_step, folder=folder, masks=run.masks,
+                     undistort_images=False)
     model = read_colmap_model(result.model_dir, result.image_dir, source="sfm")
-    model.mask_dir = result.mask_dir
+    model.mask_dir, model.lens_model = result.mask_dir, result.lens_model
     model.save(run.ws.poses_path)
     run.progress.update("poses", done=len(steps), total=len(steps))
     if result.left_out:

@@ -117,18 +117,63 @@ def _extract(folder: ImageFolder, database: Path, options: SfmOptions, mask_dir:
         reader.camera_params = ",".join(repr(float(v)) for v in options.intrinsics)
     if mask_dir is not None:
         reader.mask_path = mask_dir
-    # Importing first gives image ids in a fixed order (by camera group, then name), whatever the
-    # extraction threads do. Each image gets a camera of its own here: COLMAP verifies the pairs
-    # of images that share a camera at about twice the cost and keeps fewer of them (castle-P19:
-    # 36 s and 139 pairs instead of 16 s and 149), so the groups share their camera only after
-    # matching (:func:`share_cameras`).
-    for group in camera_groups(options, folder):
-        pycolmap.import_images(database, folder.root, camera_mode=pycolmap.CameraMode.PER_IMAGE, image_names=group,
-                               options=reader)
+    # Each image gets a camera of its own here: COLMAP verifies the pairs of images that share a
+    # camera at about twice the cost and keeps fewer of them (castle-P19: 36 s and 139 pairs
+    # instead of 16 s and 149), so the groups share their camera only after matching
+    # (:func:`share_cameras`). Extraction imports the images as it reads them (one decoding of
+    # each photo; importing first costs another, 1.9 s for 19 photos of 6 MP), but its threads
+    # write them in the order they finish: :func:`renumber_images` then fixes the ids.
+    order = [name for group in camera_groups(options, folder) for name in group]
     pycolmap.extract_features(
-        database, folder.root, image_names=folder.names, reader_options=reader,
-        extraction_options=_extraction_options(options, peak_threshold), device=pycolmap.Device.cpu,
+        database, folder.root, image_names=order, camera_mode=pycolmap.CameraMode.PER_IMAGE,
+        reader_options=reader, extraction_options=_extraction_options(options, peak_threshold),
+        device=pycolmap.Device.cpu,
     )
+    renumber_images(database, order)
+
+
+def renumber_images(database: Path, names: list[str]) -> None:
+    """Rewrite ``database`` (images with a camera, rig and frame each, their keypoints and
+    descriptors, no matches yet) so that image ``k`` of ``names`` has image, camera, rig and
+    frame id ``k + 1``: the same ids whatever order the extraction threads finished in, so the
+    mapper, which breaks its ties by id, gives the same model every run."""
+    import pycolmap
+
+    renumbered = database.with_name(database.name + ".renumbered")
+    renumbered.unlink(missing_ok=True)
+    source, target = pycolmap.Database.open(database), pycolmap.Database.open(renumbered)
+    try:
+        images = {image.name: image for image in source.read_all_images()}
+        cameras = {camera.camera_id: camera for camera in source.read_all_cameras()}
+        priors: dict[int, list] = {}
+        for prior in source.read_all_pose_priors():
+            priors.setdefault(prior.corr_data_id.id, []).append(prior)
+        for new_id, name in enumerate(names, start=1):
+            old = images[name]
+            camera = cameras[old.camera_id]
+            camera.camera_id = new_id
+            target.write_camera(camera, use_camera_id=True)
+            sensor = pycolmap.sensor_t(pycolmap.SensorType.CAMERA, new_id)
+            rig = pycolmap.Rig()
+            rig.rig_id = new_id
+            rig.add_ref_sensor(sensor)
+            target.write_rig(rig, use_rig_id=True)
+            frame = pycolmap.Frame()
+            frame.frame_id, frame.rig_id = new_id, new_id
+            frame.add_data_id(pycolmap.data_t(sensor, new_id))
+            target.write_frame(frame, use_frame_id=True)
+            image = pycolmap.Image(name=name, camera_id=new_id, image_id=new_id)
+            image.frame_id = new_id
+            target.write_image(image, use_image_id=True)
+            target.write_keypoints(new_id, source.read_keypoints(old.image_id))
+            target.write_descriptors(new_id, source.read_descriptors(old.image_id))
+            for prior in priors.get(old.image_id, []):
+                prior.corr_data_id = pycolmap.data_t(sensor, new_id)
+                target.write_pose_prior(prior)
+    finally:
+        source.close()
+        target.close()
+    renumbered.replace(database)
 
 
 def share_cameras(database: Path, groups: list[list[str]]) -> None:

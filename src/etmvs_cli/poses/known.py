@@ -51,11 +51,11 @@ def image_size(path: Path) -> tuple[int, int]:
 
 
 def import_colmap(model_path: str | Path, image_dir: str | Path, work_dir: str | Path) -> SparseModel:
-    """A COLMAP model (text or binary) and its images. Models with lens distortion are first
-    undistorted by pycolmap into ``work_dir/undistorted``."""
-    from etmvs_cli.poses.colmap import colmap_logging
-    from etmvs_cli.poses.sfm import undistort
+    """A COLMAP model (text or binary) and its images. For a model with lens distortion, the
+    pinhole model is written to ``work_dir/undistorted/sparse`` and the model's cameras go with
+    the result (``lens_model``): the scene writer undistorts each image as it writes it."""
     from etmvs_cli.poses.colmap import find_colmap_model
+    from etmvs_cli.poses.undistortion import write_undistorted
 
     image_dir = Path(image_dir)
     if not image_dir.is_dir():
@@ -74,12 +74,13 @@ def import_colmap(model_path: str | Path, image_dir: str | Path, work_dir: str |
         return reconstruction_to_sparse_model(reconstruction, image_dir, source="colmap")
     out = Path(work_dir) / "undistorted"
     try:
-        with colmap_logging(verbose=False):
-            undistort(find_colmap_model(model_path), image_dir, out)
+        write_undistorted(reconstruction, None, out)
     except (ValueError, RuntimeError) as exc:
         first_line = (str(exc).strip().splitlines() or [exc.__class__.__name__])[0]
-        raise InputError(f"pycolmap could not undistort the model's images ({first_line})", image_dir) from None
-    return reconstruction_to_sparse_model(load_reconstruction(out / "sparse"), out / "images", source="colmap")
+        raise InputError(f"pycolmap could not undistort the model's cameras ({first_line})", model_path) from None
+    model = reconstruction_to_sparse_model(load_reconstruction(out / "sparse"), image_dir, source="colmap")
+    model.lens_model = find_colmap_model(model_path)
+    return model
 
 
 def import_middlebury(par_path: str | Path, image_dir: str | Path | None = None) -> SparseModel:

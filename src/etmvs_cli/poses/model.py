@@ -26,6 +26,10 @@ class SparseModel:
     the indices of the points each image sees; ``depth_ranges`` (V, 2) when the source gives them
     (an MVSNet cam file's depth line), else ``None``; ``source`` says where the poses came from;
     ``mask_dir``: where the images' masks are (``NAME.png``, :mod:`etmvs_cli.masks`), if any.
+    ``lens_model``: where the images of ``image_dir`` still have their lens distortion, the COLMAP
+    model (a folder) whose cameras took them; ``intrinsics`` and ``sizes`` are then those of the
+    undistorted pinhole cameras, and the scene writer undistorts each image
+    (:mod:`etmvs_cli.poses.undistortion`). ``None``: the images are pinhole images already.
     """
 
     names: list[str]
@@ -38,11 +42,13 @@ class SparseModel:
     depth_ranges: np.ndarray | None = None
     source: str = ""
     mask_dir: Path | None = None
+    lens_model: Path | None = None
 
     def __post_init__(self) -> None:
         count = len(self.names)
         self.image_dir = Path(self.image_dir)
         self.mask_dir = None if self.mask_dir is None else Path(self.mask_dir)
+        self.lens_model = None if self.lens_model is None else Path(self.lens_model)
         self.intrinsics = np.asarray(self.intrinsics, dtype=np.float64).reshape(count, 3, 3)
         self.extrinsics = np.asarray(self.extrinsics, dtype=np.float64).reshape(count, 4, 4)
         self.sizes = np.asarray(self.sizes, dtype=np.int64).reshape(count, 2)
@@ -93,6 +99,8 @@ class SparseModel:
             arrays["depth_ranges"] = self.depth_ranges
         if self.mask_dir is not None:
             arrays["mask_dir"] = np.array(str(self.mask_dir))
+        if self.lens_model is not None:
+            arrays["lens_model"] = np.array(str(self.lens_model))
         with atomic_path(path) as tmp:
             with open(tmp, "wb") as fh:
                 np.savez(fh, **arrays)
@@ -117,6 +125,7 @@ class SparseModel:
                     depth_ranges=data["depth_ranges"] if "depth_ranges" in data else None,
                     source=str(data["source"]),
                     mask_dir=Path(str(data["mask_dir"])) if "mask_dir" in data else None,
+                    lens_model=Path(str(data["lens_model"])) if "lens_model" in data else None,
                 )
         except (OSError, KeyError, ValueError) as exc:
             raise InputError(f"not a saved pose model ({exc.__class__.__name__})", path) from None

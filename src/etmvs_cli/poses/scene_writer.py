@@ -12,8 +12,11 @@ Layout::
 
 from __future__ import annotations
 
+import functools
 import json
+import os
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -49,13 +52,15 @@ class SceneOptions:
     for every view, overriding everything else. ``bbox``: ``(xmin, ymin, zmin, xmax, ymax, zmax)``
     of the object in world units; the depth range of each view is then that of the box's corners.
     Without either, the range comes from the model (given ranges, else its points).
-    ``jpeg_quality``: of the written images.
+    ``jpeg_quality``: of the written images. ``num_threads``: images decoded, undistorted and
+    encoded at once (-1: one per core).
     """
 
     num_sources: int = 10
     depth_range: tuple[float, float] | None = None
     bbox: tuple[float, ...] | None = None
     jpeg_quality: int = 95
+    num_threads: int = -1
 
     def validate(self) -> None:
         if self.num_sources < 1:
@@ -121,10 +126,19 @@ def choose_pairs(model: SparseModel, ranges: list[tuple[float, float]], num_sour
     return select_sources(pair_scores(model.centers, points, observations), num_sources)
 
 
-def write_image_jpeg(source: Path, target: Path, expected_size: tuple[int, int], quality: int) -> None:
+def write_image_jpeg(source: Path, target: Path, expected_size: tuple[int, int], quality: int,
+                     undistort: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
+    """The image ``source`` as a JPEG ``target``; ``undistort`` (the photo's pixels -> its pinhole
+    image's) first where the photo still has its lens distortion. The image written must be
+    ``expected_size`` ``(width, height)``; :class:`InputError` naming ``source`` otherwise."""
     image = cv2.imread(str(source), STORED_PIXELS)
     if image is None:
         raise InputError("cannot read image (missing, truncated or not an image)", source)
+    if undistort is not None:
+        try:
+            image = undistort(image)
+        except ValueError as exc:
+            raise InputError(str(exc), source) from None
     height, width = image.shape[:2]
     if (width, height) != tuple(expected_size):
         raise InputError(
@@ -133,6 +147,16 @@ def write_image_jpeg(source: Path, target: Path, expected_size: tuple[int, int],
     with atomic_path(target) as tmp:
         if not cv2.imwrite(str(tmp), image, [cv2.IMWRITE_JPEG_QUALITY, int(quality)]):
             raise write_failed(target)
+
+
+def _undistorter(model: SparseModel):
+    """The :class:`~etmvs_cli.poses.undistortion.Undistorter` of ``model.lens_model``, or ``None``."""
+    if model.lens_model is None:
+        return None
+    from etmvs_cli.poses.colmap import load_reconstruction
+    from etmvs_cli.poses.undistortion import Undistorter
+
+    return Undistorter(load_reconstruction(model.lens_model))
 
 
 def write_scene(
@@ -174,34 +198,42 @@ def write_scene(
             continue
         kept = [(new_id[s], sc) for s, sc in zip(entry.sources, entry.scores) if s in new_id]
         final_pairs.append(PairEntry(new_id[entry.ref], [s for s, _ in kept], [sc for _, sc in kept]))
-    views, view_ranges, records = {}, {}, []
-    for done, old in enumerate(keep, start=1):
-        view = new_id[old]
-        source_view = usable[old]
-        d_min, d_max = ranges[source_view]
+    undistorter = _undistorter(model)
+    if undistorter is not None:
+        undistorter.prepare([model.names[usable[old]] for old in keep])
+
+    def write_view(old: int) -> None:
+        view, source_view = new_id[old], usable[old]
         write_image_jpeg(
             model.image_path(source_view), out_dir / "images" / f"{view:08d}.jpg",
             tuple(model.sizes[source_view]), options.jpeg_quality,
+            None if undistorter is None else functools.partial(undistorter.undistort, model.names[source_view]),
         )
         mask_path = model.mask_path(source_view)
         if mask_path is not None:
             write_mask(out_dir / "masks" / f"{view:08d}.png", load_mask(mask_path, tuple(model.sizes[source_view])))
-        interval = (d_max - d_min) / NUM_PLANES
-        write_cam(
-            out_dir / "cams" / f"{view:08d}_cam.txt",
-            CamFile(model.extrinsics[source_view], model.intrinsics[source_view], d_min, interval, NUM_PLANES, d_max),
-        )
-        views[view] = model.names[source_view]
-        view_ranges[view] = (d_min, d_max)
-        records.append({
-            "id": view,
-            "name": model.names[source_view],
-            "points": int(len(model.observations[source_view])),
-            "depth_min": d_min,
-            "depth_max": d_max,
-        })
-        if on_view is not None:
-            on_view(done, len(keep))
+
+    views, view_ranges, records = {}, {}, []
+    with ThreadPoolExecutor(options.num_threads if options.num_threads > 0 else os.cpu_count() or 1) as pool:
+        for done, (old, _) in enumerate(zip(keep, pool.map(write_view, keep)), start=1):
+            view, source_view = new_id[old], usable[old]
+            d_min, d_max = ranges[source_view]
+            write_cam(
+                out_dir / "cams" / f"{view:08d}_cam.txt",
+                CamFile(model.extrinsics[source_view], model.intrinsics[source_view], d_min,
+                        (d_max - d_min) / NUM_PLANES, NUM_PLANES, d_max),
+            )
+            views[view] = model.names[source_view]
+            view_ranges[view] = (d_min, d_max)
+            records.append({
+                "id": view,
+                "name": model.names[source_view],
+                "points": int(len(model.observations[source_view])),
+                "depth_min": d_min,
+                "depth_max": d_max,
+            })
+            if on_view is not None:
+                on_view(done, len(keep))
     write_pair(out_dir / "pair.txt", final_pairs)
     write_text_atomic(
         out_dir / "views.json",
@@ -222,6 +254,7 @@ def _subset(model: SparseModel, views: list[int]) -> SparseModel:
         depth_ranges=None if model.depth_ranges is None else model.depth_ranges[views],
         source=model.source,
         mask_dir=model.mask_dir,
+        lens_model=model.lens_model,
     )
 
 

@@ -48,6 +48,7 @@ from etmvs_cli.poses.mapping import (
 )
 from etmvs_cli.poses.options import SfmOptions
 from etmvs_cli.poses.pairs import candidate_pairs, choose_matcher
+from etmvs_cli.poses.undistortion import Undistorter, write_undistorted
 
 #: The steps of a run, in order (``upright`` only where a photo's EXIF orientation turns it).
 #: ``guided`` (a second, guided matching pass over the pairs of the images the first model left
@@ -69,7 +70,8 @@ class SfmResult:
     used; ``candidate_pairs`` chosen for matching, ``guided_pairs`` matched again with guidance
     and ``matched_pairs`` with verified matches in the end;
     ``focal_lengths`` of the kept model's cameras; ``model_dir``/``image_dir``: the undistorted
-    pinhole model and images; ``mask_dir``: their undistorted masks (``NAME.png``), with
+    pinhole model and images, or without ``undistort_images`` the photos as mapped, which the
+    cameras of ``lens_model`` (the kept model) undistort (:mod:`etmvs_cli.poses.undistortion`); ``mask_dir``: their undistorted masks (``NAME.png``), with
     ``masked`` photos having one; ``peak_threshold`` and ``thresholds`` (of the mapper):
     ``default`` or the lower ones for weak data (:func:`etmvs_cli.poses.features.extract_features`,
     :func:`etmvs_cli.poses.mapping.map_images`); ``refinement``: whether the principal points were
@@ -96,6 +98,7 @@ class SfmResult:
     seconds: dict[str, float] = field(default_factory=dict)
     mask_dir: Path | None = None
     masked: int = 0
+    lens_model: Path | None = None
     georeference: dict = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
     peak_threshold: str = "default"
@@ -131,17 +134,6 @@ def _registered_names(reconstruction) -> set[str]:
     return {reconstruction.images[i].name for i in reconstruction.reg_image_ids()}
 
 
-def undistort(model_dir: Path, image_dir: Path, out_dir: Path, num_threads: int = -1) -> None:
-    """pycolmap's undistortion of a model and its images to pinhole cameras in ``out_dir``
-    (``images/``, ``sparse/``)."""
-    import pycolmap
-
-    if out_dir.exists():
-        shutil.rmtree(out_dir)
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    pycolmap.undistort_images(out_dir, model_dir, image_dir, num_threads=num_threads)
-
-
 def read_photo_masks(folder: ImageFolder, options: SfmOptions) -> dict[str, np.ndarray]:
     """Photo name -> (H, W) bool mask, upright like the photo (:func:`etmvs_cli.masks.read_mask`),
     for the photos of ``folder`` (as scanned, before any upright copy) that have one in
@@ -163,21 +155,16 @@ def write_extraction_masks(masks: dict[str, np.ndarray], folder: ImageFolder, ou
     return out_dir
 
 
-def undistort_masks(masks: dict[str, np.ndarray], distorted, undistorted_dir: Path, out_dir: Path) -> int:
-    """The masks of the registered photos resampled to their undistorted pinhole images
-    (:func:`etmvs_cli.masks.undistort_mask`), written as ``out_dir/NAME.png``; returns how many.
-    ``distorted``: the kept ``pycolmap.Reconstruction``; ``undistorted_dir``: its undistorted model."""
-    import pycolmap
+def undistort_masks(masks: dict[str, np.ndarray], undistorter: Undistorter, out_dir: Path) -> int:
+    """The masks of the registered photos resampled to their undistorted pinhole images (the
+    nearest pixel, the photos' remap tables), written as ``out_dir/NAME.png``; returns how many."""
+    from etmvs_cli.masks import write_mask
 
-    from etmvs_cli.masks import undistort_mask, write_mask
-
-    pinhole = pycolmap.Reconstruction(undistorted_dir)
-    cameras = {image.name: distorted.cameras[image.camera_id] for image in distorted.images.values() if image.has_pose}
     written = 0
-    for image in pinhole.images.values():
-        if image.name in masks and image.name in cameras:
-            keep = undistort_mask(masks[image.name], cameras[image.name], pinhole.cameras[image.camera_id])
-            write_mask(out_dir / f"{image.name}.png", keep)
+    for name in undistorter.names:
+        if name in masks:
+            keep = undistorter.undistort(name, masks[name].astype(np.uint8), nearest=True).astype(bool)
+            write_mask(out_dir / f"{name}.png", keep)
             written += 1
     return written
 
@@ -220,12 +207,15 @@ def run_sfm(
     on_step: Callable[[str], None] | None = None,
     folder: ImageFolder | None = None,
     masks: dict[str, np.ndarray] | None = None,
+    undistort_images: bool = True,
 ) -> SfmResult:
     """Poses for the photos of ``image_dir``, written under ``sfm_dir`` (see the module doc).
 
     ``on_step(name)`` is called as each step of :data:`SFM_STEPS` begins. ``folder`` and
     ``masks`` (:func:`read_photo_masks`), where the caller has checked them already, are not read
-    again. Raises :class:`InputError` for unusable input and :class:`ReconstructionError` when
+    again. ``undistort_images``: write the undistorted photos (``undistorted/images``); without,
+    the result's ``image_dir`` is the photos as mapped and ``lens_model`` the model whose cameras
+    undistort them (the scene writer does it as it writes each view). Raises :class:`InputError` for unusable input and :class:`ReconstructionError` when
     fewer than 3 images register.
     """
     options = options or SfmOptions()
@@ -302,9 +292,10 @@ def run_sfm(
         sparse.mkdir(parents=True)
         kept.write(sparse)
         step("undistortion")
-        undistort(sparse, folder.root, sfm_dir / "undistorted", options.num_threads)
-        masked = undistort_masks(masks, kept, sfm_dir / "undistorted" / "sparse",
-                                 sfm_dir / "undistorted" / "masks") if masks else 0
+        undistorted = sfm_dir / "undistorted"
+        undistorter = write_undistorted(kept, folder.root if undistort_images else None, undistorted,
+                                        options.num_threads)
+        masked = undistort_masks(masks, undistorter, undistorted / "masks") if masks else 0
         done("undistortion")
     registered = sorted(_registered_names(kept))
     return SfmResult(
@@ -322,7 +313,8 @@ def run_sfm(
         camera_model=camera_model,
         focal_lengths=[float(c.mean_focal_length()) for c in kept.cameras.values()],
         model_dir=sfm_dir / "undistorted" / "sparse",
-        image_dir=sfm_dir / "undistorted" / "images",
+        image_dir=sfm_dir / "undistorted" / "images" if undistort_images else folder.root,
+        lens_model=None if undistort_images else sparse,
         unreadable=folder.unreadable,
         seconds=seconds,
         mask_dir=sfm_dir / "undistorted" / "masks" if masks else None,
