@@ -91,6 +91,8 @@ from etmvs_cli.device import resolve_device  # noqa: E402
 from etmvs_cli.evaluation.depth_metrics import depth_error_metrics  # noqa: E402
 from etmvs_cli.geometry.reprojection import reproject_through_sources, reprojection_errors, round_trip_cameras  # noqa: E402
 from etmvs_cli.model import ETMVSNet, load_checkpoint  # noqa: E402
+from etmvs_cli.model.checkpoint import detect_architecture, read_checkpoint_file, state_dict_of  # noqa: E402
+from etmvs_cli.model.networks import build_network  # noqa: E402
 from etmvs_cli.training.calibration import CalibrationTable, choose_threshold, predict_stages  # noqa: E402
 from etmvs_cli.training.datasets import MVSNetLayout, MVSTrainingDataset, SampleOptions  # noqa: E402
 from etmvs_cli.training.metrics import range_miss  # noqa: E402
@@ -156,8 +158,8 @@ def network_depth(model: torch.nn.Module, sample: dict, device: torch.device) ->
     stages = predict_stages(model, sample, device)
     misses = None
     if "depth" in sample:
-        rows = []
-        for stage, gt, mask in zip(stages, sample["depth"], sample["mask"]):
+        rows = [[float("nan"), float("nan")]] * (len(sample["depth"]) - len(stages))  # CasMVSNet: no 1/8 stage
+        for stage, gt, mask in zip(stages, sample["depth"][-len(stages):], sample["mask"][-len(stages):]):
             valid = float((mask > 0.5).sum())
             rows.append([valid, valid * float(range_miss(stage.hypotheses.cpu(), gt[None], mask[None]))])
         misses = torch.tensor(rows, dtype=torch.float64)
@@ -297,13 +299,18 @@ def hypotheses_of(checkpoint: Path, specs: list[str]) -> list[Hypotheses]:
     chosen: list[Hypotheses] = []
     for spec in specs or ["card"]:
         if spec == "card":
-            hypotheses = recommended_hypotheses(checkpoint)
+            hypotheses = recommended_hypotheses(checkpoint, architecture_of(checkpoint))
         else:
             ndepths, ratios = spec.split("/")
             hypotheses = Hypotheses(tuple(int(v) for v in ndepths.split(",")), tuple(float(v) for v in ratios.split(",")))
         if hypotheses not in chosen:
             chosen.append(hypotheses)
     return chosen
+
+
+def architecture_of(checkpoint: Path) -> str:
+    """The network a checkpoint holds (ET-MVSNet, CasMVSNet or CasMVSNet+ET)."""
+    return detect_architecture(state_dict_of(read_checkpoint_file(checkpoint), str(checkpoint)), str(checkpoint))
 
 
 def hypotheses_label(hypotheses: Hypotheses, with_ratios: bool) -> str:
@@ -323,12 +330,15 @@ def main() -> int:
     torch.manual_seed(0)
     untrained = ETMVSNet().to(device).eval()
     methods, checkpoints, networks = {}, {}, {}
-    for base, checkpoint in [("trained", Path(weights)), *((other.stem, other) for other in ARGS.compare)]:
+    stems = [other.stem for other in ARGS.compare]
+    named = [(stem if stems.count(stem) == 1 else f"{other.parent.name}/{stem}", other)
+             for stem, other in zip(stems, ARGS.compare)]
+    for base, checkpoint in [("trained", Path(weights)), *named]:
         variants = hypotheses_of(checkpoint, ARGS.hypotheses)
         same_ndepths = len({h.ndepths for h in variants}) < len(variants)
         for hypotheses in variants:
             name = base if len(variants) == 1 else f"{base} {hypotheses_label(hypotheses, same_ndepths)}"
-            model = ETMVSNet(ndepths=hypotheses.ndepths, depth_ratios=hypotheses.depth_ratios)
+            model = build_network(architecture_of(checkpoint), hypotheses.ndepths, hypotheses.depth_ratios)
             model = load_checkpoint(checkpoint, model=model).to(device).eval()
             methods[name] = lambda s, model=model: network_depth(model, s, device)
             checkpoints[name], networks[name] = checkpoint, model
@@ -377,9 +387,9 @@ def main() -> int:
     if result["range_misses"]:
         print("\nshare of valid pixels whose true depth lies outside each stage's search range (the next stage "
               "searches only around this one's depth)")
-        print(f"{'method':<24}" + "".join(f" {f'stage {s + 1}':>8}" for s in range(4)))
+        print(f"{'method':<24}" + "".join(f" {f'at {scale}':>8}" for scale in ("1/8", "1/4", "1/2", "1/1")))
         for name, shares in result["range_misses"].items():
-            print(f"{name:<24}" + "".join(f" {share:>8.4f}" for share in shares))
+            print(f"{name:<24}" + "".join(f" {'-':>8}" if share != share else f" {share:>8.4f}" for share in shares))
     for name, table in result["calibration"].items():
         threshold = choose_threshold(table)
         kept, right = table.kept_above(threshold)

@@ -7,7 +7,6 @@ import shutil
 from pathlib import Path
 
 import cv2
-import numpy as np
 import pytest
 
 from cli_helpers import assert_one_line_error, noise_photos, run_cli

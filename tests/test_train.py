@@ -511,3 +511,32 @@ def test_averaged_weights_are_the_mean_of_the_sources(tmp_path):
     with pytest.raises(CheckpointError, match=f"{missing}: no such checkpoint"):
         average_weights([sources[0], missing], tmp_path / "bad.ckpt", {})
     assert not (tmp_path / "bad.ckpt").exists()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("arch", ["casmvsnet", "casmvsnet+et"])
+def test_casmvsnet_trains_with_its_authors_loss(synth_mvsnet, tmp_path, arch):
+    """Three stages of depth targets, CasMVSNet's smooth L1 falling, and a checkpoint in its
+    authors' layout that etmvs depth recognises."""
+    from etmvs_cli.model.checkpoint import detect_architecture
+    from etmvs_cli.training.loss import regression_loss
+    from etmvs_cli.weights.record import Hypotheses
+
+    authors = Hypotheses.authors(arch)
+    config = _config(synth_mvsnet, tmp_path / "run", arch=arch, ndepths=authors.ndepths, depth_ratios=authors.depth_ratios,
+                     max_steps=20, log_every=5, robust=False, epochs=10, val_data=str(synth_mvsnet), val_batches=1)
+    result = train(config)
+    assert result.last_loss < result.first_loss * 0.9
+    records = _records(tmp_path / "run", "train")
+    assert "loss_stage3" in records[-1] and "loss_stage4" not in records[-1]
+    assert "range_miss_stage3" in records[-1]
+    saved = torch.load(tmp_path / "run" / "weights.ckpt", weights_only=True)["model"]
+    assert detect_architecture(saved) == arch and "cost_regularization.2.prob.weight" in saved
+    # the loss is the authors': 0.5, 1 and 2 times each stage's smooth L1 over the valid pixels
+    depth = [torch.full((1, 2, 2), 10.0), torch.full((1, 4, 4), 10.0), torch.full((1, 8, 8), 10.0)]
+    outputs = [type("Out", (), {"depth": d + 0.5 * (s + 1)})() for s, d in enumerate(depth)]
+    masks = [torch.ones_like(d) for d in depth]
+    total, per_stage = regression_loss(outputs, depth, masks)
+    expected = [0.5 * 0.5 ** 2, 1.0 - 0.5, 1.5 - 0.5]  # smooth L1: x^2/2 below 1, |x| - 1/2 above
+    assert [float(v) for v in per_stage] == pytest.approx(expected)
+    assert float(total) == pytest.approx(0.5 * expected[0] + expected[1] + 2 * expected[2])

@@ -30,6 +30,7 @@ from etmvs_cli.io.atomic import atomic_path, remove_temporaries
 from etmvs_cli.io.lock import folder_lock
 from etmvs_cli.io.mvsnet import CamFile, write_cam, write_pfm
 from etmvs_cli.masks import write_mask
+from etmvs_cli.model.networks import ARCHITECTURES, build_network, input_layout
 from etmvs_cli.preview import depth_preview, write_image
 from etmvs_cli.run import ClusterOptions, ViewJob, map_views
 from etmvs_cli.scene import Scene, ViewSet
@@ -69,6 +70,8 @@ class DepthOptions:
     #: a folder of masks for the scene's views (:func:`scene_masks`); None: the scene's own masks/
     masks: Path | None = None
     masks_partial: bool = False
+    #: the network: ``auto`` (what the checkpoint holds), or one of ``ARCHITECTURES``
+    arch: str = "auto"
     cluster: ClusterOptions = field(default_factory=ClusterOptions)
 
     def validate(self) -> None:
@@ -79,8 +82,11 @@ class DepthOptions:
             raise InputError("--max-width and --max-height must be at least 64")
         if self.interval_scale <= 0:
             raise InputError(f"--interval-scale must be positive, got {self.interval_scale}")
-        problem = hypotheses_problem(self.ndepths, self.depth_ratios)
-        if problem:
+        if self.arch not in ("auto", *ARCHITECTURES):
+            raise InputError(f"--arch must be auto or one of {', '.join(ARCHITECTURES)}, got {self.arch!r}")
+        problem = hypotheses_problem(self.ndepths, self.depth_ratios,
+                                     architecture="etmvsnet" if self.arch == "auto" else self.arch)
+        if problem and self.arch != "auto":
             raise InputError(problem)
         if self.adapt_minutes < 0:
             raise InputError(f"--adapt must be a number of minutes, 0 or more, got {self.adapt_minutes}")
@@ -103,23 +109,41 @@ def resolve_weights(weights: Path | None) -> Path:
     return bundled
 
 
-def resolve_hypotheses(options: DepthOptions, weights: Path, card: dict | None = None) -> Hypotheses:
+def resolve_architecture(options: DepthOptions, weights: Path) -> str:
+    """The network ``weights`` are run with: ``options.arch``, or for ``auto`` what the
+    checkpoint holds (:func:`etmvs_cli.model.checkpoint.detect_architecture`)."""
+    if options.arch != "auto":
+        return options.arch
+    from etmvs_cli.model.checkpoint import detect_architecture, read_checkpoint_file, state_dict_of
+
+    return detect_architecture(state_dict_of(read_checkpoint_file(weights), str(weights)), str(weights))
+
+
+def resolve_hypotheses(options: DepthOptions, weights: Path, card: dict | None = None,
+                       architecture: str = "etmvsnet") -> Hypotheses:
     """The hypotheses a run uses: each of ``options.ndepths`` / ``options.depth_ratios`` given,
     else what the card of ``weights`` recommends (``card``, when already read), else the
-    authors' DTU setting."""
+    authors' DTU setting of ``architecture``. :class:`InputError` when the given ones do not fit
+    the architecture."""
+    problem = hypotheses_problem(options.ndepths, options.depth_ratios, architecture=architecture)
+    if problem:
+        raise InputError(problem)
     if options.ndepths is not None and options.depth_ratios is not None:  # no need to open the checkpoint
         return Hypotheses(tuple(options.ndepths), tuple(options.depth_ratios))
-    recommended = checkpoint_hypotheses(read_card(weights) if card is None else card, weights) or Hypotheses()
+    card = read_card(weights) if card is None else card
+    recommended = checkpoint_hypotheses(card, weights, architecture) or Hypotheses.authors(architecture)
     return Hypotheses(tuple(options.ndepths or recommended.ndepths),
                       tuple(options.depth_ratios or recommended.depth_ratios))
 
 
-def resolve_record(options: DepthOptions, weights: Path) -> tuple[Hypotheses, dict]:
-    """The hypotheses a run uses (:func:`resolve_hypotheses`) and the ``weights.json`` record of
-    its maps, from one read of the card; :class:`CheckpointError` when the card is malformed."""
+def resolve_record(options: DepthOptions, weights: Path) -> tuple[str, Hypotheses, dict]:
+    """The architecture (:func:`resolve_architecture`) and hypotheses (:func:`resolve_hypotheses`)
+    a run uses, and the ``weights.json`` record of its maps, from one read of the card;
+    :class:`CheckpointError` when the card is malformed."""
+    architecture = resolve_architecture(options, weights)
     card = read_card(weights)
-    hypotheses = resolve_hypotheses(options, weights, card)
-    return hypotheses, weights_record(weights, hypotheses, card)
+    hypotheses = resolve_hypotheses(options, weights, card, architecture)
+    return architecture, hypotheses, weights_record(weights, hypotheses, card, architecture)
 
 
 def output_paths(out_dir: Path, view: int) -> dict[str, Path]:
@@ -190,14 +214,15 @@ def view_is_done(out_dir: Path, view: int) -> bool:
 
 
 def load_model(options: DepthOptions, device: torch.device) -> torch.nn.Module:
-    """The network with the chosen weights and hypotheses (:func:`resolve_hypotheses`) on
-    ``device``, prepared for inference (batch norm folded)."""
-    from etmvs_cli.model import ETMVSNet, load_checkpoint
+    """The network (:func:`resolve_architecture`) with the chosen weights and hypotheses
+    (:func:`resolve_hypotheses`) on ``device``, prepared for inference (batch norm folded)."""
+    from etmvs_cli.model import load_checkpoint
     from etmvs_cli.model.inference import prepare_for_inference
 
     weights = resolve_weights(options.weights)
-    hypotheses = resolve_hypotheses(options, weights)
-    model = ETMVSNet(ndepths=hypotheses.ndepths, depth_ratios=hypotheses.depth_ratios)
+    architecture = resolve_architecture(options, weights)
+    hypotheses = resolve_hypotheses(options, weights, architecture=architecture)
+    model = build_network(architecture, hypotheses.ndepths, hypotheses.depth_ratios)
     model = load_checkpoint(weights, model=model)
     return prepare_for_inference(model).to(device)
 
@@ -206,7 +231,7 @@ def predict(
     model: torch.nn.Module, views: ViewSet, device: torch.device, confidence: str = "final"
 ) -> tuple[np.ndarray, np.ndarray]:
     """Final-stage ``(depth, confidence)``, both (H, W) float32, for one view set; ``confidence``
-    "product" multiplies the four stages' confidences (each at the input resolution)."""
+    "product" multiplies the stages' confidences (each at the input resolution)."""
     return predict_with_flatness(model, views, device, confidence)[:2]
 
 
@@ -290,6 +315,8 @@ def _run_depth_locked(
     masks = scene_masks(scene, options.masks, options.masks_partial)
     todo = [v for v in views if options.overwrite or not view_is_done(out_dir, v)]
     if todo and options.adapt_minutes > 0:
+        if resolve_architecture(options, resolve_weights(options.weights)) != "etmvsnet":
+            raise InputError("--adapt fine-tunes ET-MVSNet weights only; leave it out for CasMVSNet")
         from etmvs_cli.training.adapt import adapt_to_scene
 
         adapted = adapt_to_scene(scene.root, resolve_weights(options.weights), out_dir, options.adapt_minutes,
@@ -297,8 +324,9 @@ def _run_depth_locked(
         options = replace(options, weights=adapted.weights)
     if todo:  # every worker gets the same, resolved hypotheses
         weights = resolve_weights(options.weights)
-        hypotheses, record = resolve_record(options, weights)  # a malformed card fails before any output
-        options = replace(options, ndepths=hypotheses.ndepths, depth_ratios=hypotheses.depth_ratios)
+        # a malformed card or a checkpoint of the wrong network fails before any output
+        architecture, hypotheses, record = resolve_record(options, weights)
+        options = replace(options, arch=architecture, ndepths=hypotheses.ndepths, depth_ratios=hypotheses.depth_ratios)
     out_dir.mkdir(parents=True, exist_ok=True)
     with atomic_path(out_dir / "pair.txt") as tmp:
         shutil.copyfile(scene.root / "pair.txt", tmp)
@@ -340,7 +368,8 @@ class _DepthWorker:
         """Depth and confidence of ``view``, its five files written; returns ``view``."""
         options = self.options
         view_set = self.scene.load_views(
-            view, options.num_views, options.max_width, options.max_height, NUM_PLANES, options.interval_scale
+            view, options.num_views, options.max_width, options.max_height, NUM_PLANES, options.interval_scale,
+            input_layout(options.arch),
         )
         depth, confidence, flat = predict_with_flatness(self.model, view_set, self.device, options.confidence)
         keep = apply_mask(depth, confidence, self.masks[view]) if view in self.masks else None

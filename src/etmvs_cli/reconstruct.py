@@ -62,6 +62,8 @@ class DepthStageOptions:
     #: None: the weights' card decides (:func:`etmvs_cli.depth.resolve_hypotheses`)
     ndepths: tuple[int, ...] | None = None
     depth_ratios: tuple[float, ...] | None = None
+    #: the network: auto (what the checkpoint holds), etmvsnet, casmvsnet or casmvsnet+et
+    arch: str = "auto"
     cluster: ClusterOptions = field(default_factory=ClusterOptions)
 
     def settings(self) -> dict:
@@ -70,7 +72,7 @@ class DepthStageOptions:
                  if value is not None}
         return {"weights": weights, "num_views": self.num_views, "max_width": self.max_width,
                 "max_height": self.max_height, **({"adapt_minutes": self.adapt_minutes} if self.adapt_minutes else {}),
-                **given}
+                **({"arch": self.arch} if self.arch != "auto" else {}), **given}
 
 
 @dataclass
@@ -386,7 +388,7 @@ def _run_depth(run: _Run) -> dict:
     options = DepthOptions(weights=opts.weights, num_views=opts.num_views, max_width=opts.max_width,
                            max_height=opts.max_height, device=opts.device, overwrite=run.overwrite_depth,
                            adapt_minutes=opts.adapt_minutes, ndepths=opts.ndepths, depth_ratios=opts.depth_ratios,
-                           cluster=opts.cluster)
+                           arch=opts.arch, cluster=opts.cluster)
     state = {"done": 0, "total": None}
 
     def on_start(total: int) -> None:
@@ -699,7 +701,8 @@ def _validate_before_running(run: _Run, stages: list[str], from_stage: str | Non
         from etmvs_cli.depth import DepthOptions, resolve_record, resolve_weights
 
         depth = run.options.depth
-        options = DepthOptions(weights=depth.weights, ndepths=depth.ndepths, depth_ratios=depth.depth_ratios)
+        options = DepthOptions(weights=depth.weights, ndepths=depth.ndepths, depth_ratios=depth.depth_ratios,
+                               arch=depth.arch)
         options.validate()
         resolve_record(options, resolve_weights(depth.weights))  # a malformed card fails here, not after poses
     if "fusion" in stages:

@@ -15,7 +15,15 @@ import numpy as np
 
 from etmvs_cli.checks import check_depth_range, warn_far_cameras
 from etmvs_cli.errors import InputError
-from etmvs_cli.geometry.cameras import camera_centre, depth_range, resized_shape, scale_intrinsic, stage_projections
+from etmvs_cli.geometry.cameras import (
+    ETMVSNET_LAYOUT,
+    InputLayout,
+    camera_centre,
+    depth_range,
+    resized_shape,
+    scale_intrinsic,
+    stage_projections,
+)
 from etmvs_cli.io.mvsnet import CamFile, PairEntry, read_cam, read_pair
 from etmvs_cli.run.local import ordered_map, worker_count
 
@@ -34,8 +42,8 @@ def read_image_rgb(path: str | Path) -> np.ndarray:
 class ViewSet:
     """One network input: a reference view and its sources, resized.
 
-    ``images`` (V, 3, H, W) float32 in [0, 1], reference first; ``proj_matrices`` 4 arrays
-    (V, 2, 4, 4), stage 1 first; ``depth_min``/``depth_max`` of the reference's plane sweep;
+    ``images`` (V, 3, H, W) float32 in [0, 1], reference first; ``proj_matrices`` one array
+    (V, 2, 4, 4) per stage, stage 1 first; ``depth_min``/``depth_max`` of the reference's plane sweep;
     ``view_ids`` (V,); ``intrinsic`` (3, 3) and ``extrinsic`` (4, 4) of the reference at the
     network input resolution; ``cam`` the reference's cam file as read, from ``cam_path``.
     """
@@ -115,8 +123,10 @@ class Scene:
         max_height: int = 864,
         num_planes: int = 192,
         interval_scale: float = 1.06,
+        layout: InputLayout = ETMVSNET_LAYOUT,
     ) -> ViewSet:
-        """Read ``ref`` and its sources and build the network input (DTU test preset by default)."""
+        """Read ``ref`` and its sources and build the network input (DTU test preset by default)
+        for a network of ``layout`` (its size multiple and stages)."""
         if ref not in self.pairs:
             raise InputError(f"view {ref} is not in pair.txt", self.root / "pair.txt")
         view_ids = [ref, *self.source_views(ref, num_views)]
@@ -135,7 +145,7 @@ class Scene:
             cam = self.cams[view]
             height, width = image.shape[:2]
             if target is None:
-                target = resized_shape(height, width, max_height, max_width)
+                target = resized_shape(height, width, max_height, max_width, layout.size_multiple)
                 if min(target) < 64:
                     raise InputError(
                         f"image of {width} x {height} shrinks below 64 pixels with --max-width {max_width}"
@@ -153,7 +163,7 @@ class Scene:
         return ViewSet(
             view_ids=view_ids,
             images=np.ascontiguousarray(np.stack(images)),
-            proj_matrices=stage_projections(np.stack(extrinsics), np.stack(intrinsics)),
+            proj_matrices=stage_projections(np.stack(extrinsics), np.stack(intrinsics), layout.stage_scales),
             depth_min=depth_min,
             depth_max=depth_max,
             intrinsic=intrinsics[0],

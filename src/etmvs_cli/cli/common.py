@@ -127,16 +127,22 @@ def parse_per_stage(given: str | None, parse, option: str) -> tuple | None:
     return tuple(values)
 
 
-#: ``etmvs depth`` and ``etmvs reconstruct``: the depth hypotheses, by default the weights' card's.
+#: ``etmvs depth`` and ``etmvs reconstruct``: the network and its depth hypotheses, by default the weights' card's.
+ARCH_OPT = typer.Option(
+    "auto", "--arch",
+    help="The network the weights are for: auto (what the checkpoint holds), etmvsnet, casmvsnet (CasMVSNet, "
+         "Gu et al. 2020, the authors' checkpoints load) or casmvsnet+et (CasMVSNet with the Epipolar Transformer).")
 NDEPTHS_OPT = typer.Option(
     None, "--ndepths",
     help="Depth hypotheses per cascade stage, coarsest first. Default: what the weights' card recommends "
-         "(the bundled weights: 16,16,4,4), else the authors' DTU setting 8,8,4,4.")
+         "(the bundled weights: 16,16,4,4), else the authors' DTU setting: 8,8,4,4 for ET-MVSNet, 48,32,8 for "
+         "CasMVSNet (multiples of 8).")
 DEPTH_RATIOS_OPT = typer.Option(
     None, "--depth-ratios",
     help="Half-width of each refined search range in hypothesis intervals of the stage before it; value i sets "
          "stage i+2's range (the authors' indexing, so the last value is unused). Default: the weights' card "
-         "(the bundled weights: 0.75,0.5,0.5,0.5), else 0.5,0.5,0.5,0.5.")
+         "(the bundled weights: 0.75,0.5,0.5,0.5), else 0.5,0.5,0.5,0.5. For CasMVSNet: each stage's plane "
+         "spacing in intervals of the range / 192, the first unused (the authors' 4,2,1).")
 
 
 MESH_FAR_OPT = typer.Option(

@@ -9,6 +9,7 @@ import typer
 from etmvs_cli.cli.app import app
 from etmvs_cli.cli.cluster import CLUSTER_OPT, RAY_ACTORS_OPT, RAY_ADDRESS_OPT, RAY_CPUS_OPT, cluster_options
 from etmvs_cli.cli.common import (
+    ARCH_OPT,
     DEPTH_RATIOS_OPT,
     NDEPTHS_OPT,
     console,
@@ -26,16 +27,17 @@ from etmvs_cli.cli.common import (
 def depth(
     scene: Path = typer.Argument(..., help="Scene folder in the MVSNet layout: images/, cams/, pair.txt."),
     out: Path = typer.Option(..., "--out", "-o", help="Output folder (depth_est/, confidence/, cams/, images/, preview/, pair.txt)."),
-    weights: Path = typer.Option(None, "--weights", "-w", help="ET-MVSNet checkpoint (the authors' format or ours). Default: the bundled weights."),
+    weights: Path = typer.Option(None, "--weights", "-w", help="ET-MVSNet or CasMVSNet checkpoint (the authors' format or ours; --arch). Default: the bundled weights."),
     num_views: int = typer.Option(5, "--num-views", "-n", help="Views per estimate: the reference plus the first N-1 sources of pair.txt (5 for DTU, 11 for Tanks and Temples)."),
-    max_width: int = typer.Option(1152, "--max-width", help="Largest network input width; images are scaled down to fit, then cut to a multiple of 64."),
+    max_width: int = typer.Option(1152, "--max-width", help="Largest network input width; images are scaled down to fit, then cut to a multiple of 64 (32 for CasMVSNet)."),
     max_height: int = typer.Option(864, "--max-height", help="Largest network input height (see --max-width)."),
     views: str = typer.Option(None, "--views", help="Comma-separated reference view ids to process, e.g. 0,3,7. Default: every view of pair.txt."),
     device: str = typer.Option("auto", "--device", help="auto (CUDA when available), cpu or cuda."),
     interval_scale: float = typer.Option(1.06, "--interval-scale", help="Factor on the cam file's depth interval (the DTU preset uses 1.06)."),
+    arch: str = ARCH_OPT,
     ndepths: str = NDEPTHS_OPT,
     depth_ratios: str = DEPTH_RATIOS_OPT,
-    confidence: str = typer.Option("final", "--confidence", help="final: the last stage's probability (DTU); product: the product of the four stages' (the authors' Tanks and Temples scripts, Lighthouse excepted)."),
+    confidence: str = typer.Option("final", "--confidence", help="final: the last stage's probability (DTU); product: the product of every stage's (the authors' Tanks and Temples scripts, Lighthouse excepted)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Recompute views whose outputs already exist (default: skip them, so an interrupted run resumes)."),
     adapt: float = typer.Option(0.0, "--adapt", help="First fine-tune a copy of the weights on this scene's own views for at most this many minutes (self-supervised: photometric, smoothness and multi-view consistency losses, with the depth loss on a few synthetic scenes textured with its photos so that the weights do not drift), kept as OUT/adapted.ckpt and reused on a rerun; 0: no adaptation."),
     masks: Path = typer.Option(None, "--masks", help="Folder of object masks, one PNG per view at its image's size (white = keep), named like the view's image (00000000.png) or like the photo it came from (views.json): no depth where a mask is black. Default: the scene's own masks/ folder, where it has one."),
@@ -64,6 +66,7 @@ def depth(
         confidence=confidence,
         masks=masks,
         masks_partial=masks_partial,
+        arch=arch,
         cluster=cluster_options(cluster, ray_address, ray_actors, ray_cpus),
     )
     if options.views == []:

@@ -90,15 +90,20 @@ def train_command(
              "each step adds one pair of its views to the supervised loss; without DATA, it is all the training."),
     self_supervised_weight: float = typer.Option(1.0, "--self-supervised-weight",
                                                  help="Weight of the self-supervised loss against the supervised one."),
-    ndepths: str = typer.Option("8,8,4,4", "--ndepths",
+    arch: str = typer.Option("etmvsnet", "--arch",
+                             help="The network: etmvsnet (cross entropy on every stage), casmvsnet or casmvsnet+et "
+                                  "(CasMVSNet's smooth L1 on every stage's depth, weights 0.5,1,2)."),
+    ndepths: str = typer.Option(None, "--ndepths",
                                 help="Depth hypotheses per cascade stage, coarsest first, to train and validate with "
-                                     "(the authors' training setting by default)."),
-    depth_ratios: str = typer.Option("0.5,0.5,0.5,0.5", "--depth-ratios",
-                                     help="Half-width of each refined search range in hypothesis intervals of the "
-                                          "stage before it, as etmvs depth --depth-ratios."),
+                                     "(default: the authors' training setting, 8,8,4,4 for ET-MVSNet, 48,32,8 for "
+                                     "CasMVSNet)."),
+    depth_ratios: str = typer.Option(None, "--depth-ratios",
+                                     help="The refined ranges, as etmvs depth --depth-ratios (default: 0.5,0.5,0.5,0.5 "
+                                          "for ET-MVSNet, 4,2,1 for CasMVSNet)."),
 ) -> None:
-    """Train ET-MVSNet on depth ground truth: cross entropy on every stage, Adam with warm-up and step decay."""
+    """Train a depth network on depth ground truth with its authors' loss, Adam with warm-up and step decay."""
     from etmvs_cli.training.trainer import TrainConfig, TrainProgress, resume, train
+    from etmvs_cli.weights.record import Hypotheses
 
     size = parse_size(image_size, "--image-size")
     height, width = size if size else (None, None)
@@ -132,8 +137,10 @@ def train_command(
                 log_every=log_every, val_every=val_every, val_batches=val_batches,
                 self_supervised=tuple(str(p) for p in self_supervised),
                 self_supervised_weight=self_supervised_weight,
-                ndepths=tuple(parse_int_list(ndepths, "--ndepths") or ()),
-                depth_ratios=tuple(parse_float_list(depth_ratios, "--depth-ratios")))
+                arch=arch,
+                ndepths=tuple(parse_int_list(ndepths, "--ndepths") or ()) if ndepths else Hypotheses.authors(arch).ndepths,
+                depth_ratios=(tuple(parse_float_list(depth_ratios, "--depth-ratios")) if depth_ratios
+                              else Hypotheses.authors(arch).depth_ratios))
             result = train(config, on_progress)
     if not result.main_process:
         return

@@ -51,6 +51,9 @@ from etmvs_cli.weights.record import (
 
 METHODS = ("dynamic", "pcd")
 DEFAULT_CONF = {"dynamic": 0.55, "pcd": 0.9}
+#: The photometric threshold CasMVSNet's authors fuse with (their test script's ``--conf``): its
+#: confidence sums the probability of four planes, higher than ET-MVSNet's one-plane maximum.
+CASMVSNET_CONF = 0.9
 NORMALS = ("open3d", "depth", "none")
 PCD_DEFAULTS = {"min_views": 5, "max_reproj_px": 0.25, "max_rel_depth": 0.001}
 #: The dynamic check's DTU settings (:class:`FusionOptions` defaults), what a weights card's
@@ -167,13 +170,16 @@ class FusionOptions:
         what the weights behind its depth maps recommend (``weights.json``) fills in what was
         not chosen: their threshold (chosen from their calibration) when ``conf`` is None, their
         levels (chosen on held-out scenes, :mod:`etmvs_cli.fusion.calibration`) when the
-        dynamic settings are DTU's. Weights that recommend nothing keep the DTU preset."""
+        dynamic settings are DTU's. Weights that recommend nothing keep the DTU preset, but for
+        CasMVSNet's threshold (:data:`CASMVSNET_CONF`) where the maps come from a CasMVSNet."""
         if not self.follow_weights or self.method != "dynamic" or self.from_weights:
             return self
         record = read_weights_record(workspace) or {}
         changes: dict = {}
         taken: list[str] = []
         conf = checkpoint_fusion_conf(record) if self.conf is None else None
+        if conf is None and self.conf is None and str(record.get("architecture", "")).startswith("casmvsnet"):
+            conf = CASMVSNET_CONF
         if conf is not None:
             changes["conf"] = conf
             taken.append("conf")

@@ -7,6 +7,7 @@ float32), because the depth maps of published checkpoints depend on those bits.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -20,11 +21,26 @@ STAGE_SCALES = (0.125, 0.25, 0.5, 1.0)
 SIZE_BASE = 64
 
 
-def resized_shape(height: int, width: int, max_height: int, max_width: int) -> tuple[int, int]:
+@dataclass(frozen=True)
+class InputLayout:
+    """What a network's input must be: sides a multiple of ``size_multiple``, and one projection
+    stack per stage at ``stage_scales`` of the input (stage 1 first)."""
+
+    size_multiple: int
+    stage_scales: tuple[float, ...]
+
+
+ETMVSNET_LAYOUT = InputLayout(SIZE_BASE, STAGE_SCALES)
+CASMVSNET_LAYOUT = InputLayout(32, (0.25, 0.5, 1.0))
+
+
+def resized_shape(height: int, width: int, max_height: int, max_width: int,
+                  base: int = SIZE_BASE) -> tuple[int, int]:
     """The network input size ``(new_h, new_w)`` for an image of ``(height, width)``.
 
     Scale to fit ``max_height x max_width`` (height first, then width if still too wide), then
-    round both sides down to a multiple of 64, as the reference test loader does.
+    round both sides down to a multiple of ``base`` (64 for ET-MVSNet, 32 for CasMVSNet), as the
+    reference test loaders do.
     """
     if height > max_height or width > max_width:
         scale = max_height / height
@@ -32,8 +48,8 @@ def resized_shape(height: int, width: int, max_height: int, max_width: int) -> t
             scale = max_width / width
     else:
         scale = 1.0
-    new_w = int(math.floor(scale * width / SIZE_BASE) * SIZE_BASE)
-    new_h = int(math.floor(scale * height / SIZE_BASE) * SIZE_BASE)
+    new_w = int(math.floor(scale * width / base) * base)
+    new_h = int(math.floor(scale * height / base) * base)
     return new_h, new_w
 
 
@@ -45,7 +61,8 @@ def scale_intrinsic(intrinsic: np.ndarray, scale_x: float, scale_y: float) -> np
     return out
 
 
-def stage_projections(extrinsics: np.ndarray, intrinsics: np.ndarray) -> list[np.ndarray]:
+def stage_projections(extrinsics: np.ndarray, intrinsics: np.ndarray,
+                      scales: tuple[float, ...] = STAGE_SCALES) -> list[np.ndarray]:
     """Per-stage projection stacks as the network takes them.
 
     Args:
@@ -53,8 +70,9 @@ def stage_projections(extrinsics: np.ndarray, intrinsics: np.ndarray) -> list[np
         intrinsics: (V, 3, 3) at the network input resolution, float32.
 
     Returns:
-        4 arrays (V, 2, 4, 4) float32, stage 1 (1/8 resolution) first: ``[:, 0]`` the extrinsic,
-        ``[:, 1, :3, :3]`` the intrinsic of that stage (``[:, 1]`` otherwise zero).
+        one array (V, 2, 4, 4) float32 per stage of ``scales`` (ET-MVSNet's 1/8 ... 1 by default),
+        stage 1 first: ``[:, 0]`` the extrinsic, ``[:, 1, :3, :3]`` the intrinsic of that stage
+        (``[:, 1]`` otherwise zero).
     """
     extrinsics = np.asarray(extrinsics, dtype=np.float32)
     intrinsics = np.asarray(intrinsics, dtype=np.float32)
@@ -62,7 +80,7 @@ def stage_projections(extrinsics: np.ndarray, intrinsics: np.ndarray) -> list[np
     full[:, 0] = extrinsics
     full[:, 1, :3, :3] = intrinsics
     stages = []
-    for scale in STAGE_SCALES:
+    for scale in scales:
         stage = full.copy()
         stage[:, 1, :2, :] = full[:, 1, :2, :] * np.float32(scale)
         stages.append(stage)

@@ -1,7 +1,9 @@
 """Checkpoints in the authors' format: ``{"epoch": e, "model": state_dict, ...}`` in their tensor names.
 
-The one table below, ``NAME_TABLE``, maps our module names onto the authors' (prefix for prefix);
-everything else here goes through it, so both code bases read each other's checkpoints.
+One table per architecture maps our module names onto the authors' (prefix for prefix):
+``NAME_TABLE`` for ET-MVSNet, ``CASMVSNET_NAME_TABLE`` for CasMVSNet (alibaba/cascade-stereo's
+names; CasMVSNet+ET's Epipolar Transformer is named as in ET-MVSNet). Everything else here goes
+through them, so both code bases read each other's checkpoints.
 """
 
 from __future__ import annotations
@@ -18,7 +20,10 @@ from torch import Tensor, nn
 from etmvs_cli.checks import check_state_dict_finite
 from etmvs_cli.errors import CheckpointError
 from etmvs_cli.io.atomic import atomic_path, write_failed
+from etmvs_cli.model.casmvsnet import NUM_STAGES as CASMVSNET_STAGES
+from etmvs_cli.model.casmvsnet import CasMVSNet
 from etmvs_cli.model.etmvsnet import NUM_STAGES, ETMVSNet
+from etmvs_cli.model.networks import DISPLAY_NAMES
 
 _ET_LAYER = "feature.epipolar_encoder.encoder.layers.0."
 _REGULARIZER_BLOCKS = (
@@ -59,36 +64,83 @@ NAME_TABLE: tuple[tuple[str, str], ...] = (
 )
 
 
-def _lookup(name: str, direction: int) -> tuple[int, str]:
+_CASMVSNET_REGULARIZER_BLOCKS = tuple(
+    (ours, theirs) for ours, theirs in _REGULARIZER_BLOCKS if not ours.startswith("up")
+) + (("up2.", "conv7."), ("up1.", "conv9."), ("up0.", "conv11."))
+
+#: (our prefix, CasMVSNet's authors' prefix) for every tensor of :class:`CasMVSNet`.
+CASMVSNET_NAME_TABLE: tuple[tuple[str, str], ...] = (
+    ("features.level0.", "feature.conv0."),
+    ("features.level1.", "feature.conv1."),
+    ("features.level2.", "feature.conv2."),
+    ("features.output2.", "feature.out1."),
+    ("features.lateral1.", "feature.inner1."),
+    ("features.lateral0.", "feature.inner2."),
+    ("features.output1.", "feature.out2."),
+    ("features.output0.", "feature.out3."),
+) + tuple((ours, theirs) for ours, theirs in NAME_TABLE if ours.startswith("features.epipolar_transformer.")) + tuple(
+    (f"regularizers.{stage}.{ours}", f"cost_regularization.{stage}.{theirs}")
+    for stage in range(CASMVSNET_STAGES) for ours, theirs in _CASMVSNET_REGULARIZER_BLOCKS
+)
+
+
+
+def name_table(model: nn.Module) -> tuple[tuple[str, str], ...]:
+    """The name table of ``model``'s architecture."""
+    return CASMVSNET_NAME_TABLE if isinstance(model, CasMVSNet) else NAME_TABLE
+
+
+def architecture_name(model: nn.Module) -> str:
+    """``etmvsnet``, ``casmvsnet`` or ``casmvsnet+et``."""
+    return model.architecture if isinstance(model, CasMVSNet) else "etmvsnet"
+
+
+def detect_architecture(state_dict: Mapping[str, Tensor], origin: str = "checkpoint") -> str:
+    """Which of :data:`etmvs_cli.model.networks.ARCHITECTURES` a state dict (the authors' names or ours) is for; raises
+    :class:`CheckpointError` when it is none of them."""
+    names = [name[len("module."):] if name.startswith("module.") else name for name in state_dict]
+    epipolar = any("epipolar" in name for name in names)
+    if any(name.startswith(("cost_regularization.", "regularizers.0.probability.weight")) for name in names) and \
+            not any(name.startswith(("reg.", "feature.conv3.", "features.level3.")) for name in names):
+        return "casmvsnet+et" if epipolar else "casmvsnet"
+    if any(name.startswith(("reg.", "regularizers.")) for name in names):
+        return "etmvsnet"
+    raise CheckpointError(f"{origin}: the checkpoint is neither ET-MVSNet nor CasMVSNet (no cost regulariser "
+                          f"tensors: {', '.join(names[:3])}{' ...' if len(names) > 3 else ''})")
+
+
+def _lookup(name: str, direction: int, table: tuple[tuple[str, str], ...] = NAME_TABLE) -> tuple[int, str]:
     """(table row, renamed) for ``name``; direction 0: ours -> theirs, 1: theirs -> ours.
 
     A name that no prefix matches keeps its spelling and sorts last.
     """
-    for row, pair in enumerate(NAME_TABLE):
+    for row, pair in enumerate(table):
         source, target = pair[direction], pair[1 - direction]
         if name.startswith(source):
             return row, target + name[len(source):]
-    return len(NAME_TABLE), name
+    return len(table), name
 
 
-def _rename(name: str, direction: int) -> str:
-    return _lookup(name, direction)[1]
+def _rename(name: str, direction: int, table: tuple[tuple[str, str], ...] = NAME_TABLE) -> str:
+    return _lookup(name, direction, table)[1]
 
 
-def to_reference_names(state_dict: Mapping[str, Tensor]) -> dict[str, Tensor]:
+def to_reference_names(state_dict: Mapping[str, Tensor],
+                       table: tuple[tuple[str, str], ...] = NAME_TABLE) -> dict[str, Tensor]:
     """Our state dict -> the authors' tensor names, in the authors' order."""
-    renamed = [(_lookup(name, 0), position, value) for position, (name, value) in enumerate(state_dict.items())]
+    renamed = [(_lookup(name, 0, table), position, value) for position, (name, value) in enumerate(state_dict.items())]
     renamed.sort(key=lambda item: (item[0][0], item[1]))
     return {name: value for (_, name), _, value in renamed}
 
 
-def from_reference_names(state_dict: Mapping[str, Tensor]) -> dict[str, Tensor]:
+def from_reference_names(state_dict: Mapping[str, Tensor],
+                         table: tuple[tuple[str, str], ...] = NAME_TABLE) -> dict[str, Tensor]:
     """The authors' tensor names (with or without a ``module.`` prefix) -> ours; our own names pass through."""
     out = {}
     for name, value in state_dict.items():
         if name.startswith("module."):
             name = name[len("module."):]
-        out[_rename(name, 1)] = value
+        out[_rename(name, 1, table)] = value
     return out
 
 
@@ -106,7 +158,7 @@ def read_checkpoint_file(path: Path, map_location: Any = "cpu") -> Any:
         raise CheckpointError(f"{path}: not a PyTorch checkpoint ({type(exc).__name__}: {exc})") from None
 
 
-def _state_dict_of(content: Any, origin: str) -> Mapping[str, Tensor]:
+def state_dict_of(content: Any, origin: str) -> Mapping[str, Tensor]:
     """The model's tensors from a loaded checkpoint: ``{"model": sd}``, ``{"state_dict": sd}`` or ``sd``."""
     if isinstance(content, Mapping):
         for key in ("model", "state_dict"):
@@ -134,43 +186,51 @@ def check_fit(model: nn.Module, state_dict: Mapping[str, Tensor], origin: str) -
     misshaped = [f"{n} {tuple(state_dict[n].shape)} != {tuple(expected[n].shape)}"
                  for n in expected if n in state_dict and state_dict[n].shape != expected[n].shape]
     if missing or unexpected or misshaped:
-        theirs = {ours: _rename(ours, 0) for ours in list(expected) + list(state_dict)}
+        table = name_table(model)
+        theirs = {ours: _rename(ours, 0, table) for ours in list(expected) + list(state_dict)}
         parts = []
         if missing:
             parts.append(_format_names("missing", [theirs[n] for n in missing]))
         if unexpected:
             parts.append(_format_names("unexpected", [theirs[n] for n in unexpected]))
         if misshaped:
-            parts.append(_format_names("mis-shaped", [_rename(m, 0) for m in misshaped]))
-        raise CheckpointError(f"{origin}: the checkpoint does not fit ET-MVSNet; " + "; ".join(parts))
+            parts.append(_format_names("mis-shaped", [_rename(m, 0, table) for m in misshaped]))
+        raise CheckpointError(f"{origin}: the checkpoint does not fit {DISPLAY_NAMES[architecture_name(model)]}; "
+                              + "; ".join(parts))
 
 
-def load_checkpoint(path_or_state: str | os.PathLike | Mapping[str, Any], model: ETMVSNet | None = None,
-                    map_location: Any = "cpu", origin: str | None = None) -> ETMVSNet:
+def load_checkpoint(path_or_state: str | os.PathLike | Mapping[str, Any], model: nn.Module | None = None,
+                    map_location: Any = "cpu", origin: str | None = None) -> nn.Module:
     """A model with the weights of a checkpoint, in eval mode.
 
     Args:
         path_or_state: a checkpoint file, or what ``torch.load`` returned for one. Accepted are the
             authors' ``{"epoch", "model": state_dict, ...}``, ``{"state_dict": ...}`` and a bare
             state dict, in the authors' names or ours, with or without a ``module.`` prefix.
-        model: the model to load into; None builds ``ETMVSNet()`` (the authors' configuration).
+        model: the model to load into (:class:`ETMVSNet` or :class:`CasMVSNet`); None builds
+            ``ETMVSNet()`` (the authors' configuration).
         map_location: passed to ``torch.load``.
         origin: what error messages name for an already loaded ``path_or_state`` (default
             "checkpoint"); a file is named by its path.
 
     Raises:
-        CheckpointError: the file is missing or not a torch checkpoint, or its tensors do not fit
-            (the message lists missing / unexpected / mis-shaped tensors by the authors' names).
+        CheckpointError: the file is missing or not a torch checkpoint, it is for another
+            architecture (the message names it), or its tensors do not fit (the message lists
+            missing / unexpected / mis-shaped tensors by the authors' names).
     """
     if isinstance(path_or_state, Mapping):
         origin, content = origin or "checkpoint", path_or_state
     else:
         origin = str(path_or_state)
         content = read_checkpoint_file(Path(path_or_state), map_location)
-    stored = _state_dict_of(content, origin)
+    stored = state_dict_of(content, origin)
     check_state_dict_finite(stored, origin)
-    state_dict = from_reference_names(stored)
     model = ETMVSNet() if model is None else model
+    expected, found = architecture_name(model), detect_architecture(stored, origin)
+    if found != expected:
+        raise CheckpointError(f"{origin}: the checkpoint is for {DISPLAY_NAMES[found]}, not {DISPLAY_NAMES[expected]}"
+                              f" (give --arch {found}, or leave --arch at auto)")
+    state_dict = from_reference_names(stored, name_table(model))
     check_fit(model, state_dict, origin)
     model.load_state_dict(state_dict, strict=True)
     return model.eval()
@@ -184,7 +244,7 @@ def save_checkpoint(path: str | os.PathLike, model: nn.Module, **extra: Any) -> 
     """
     module = model.module if isinstance(model, (nn.DataParallel, nn.parallel.DistributedDataParallel)) else model
     state = {name: value.detach().cpu() for name, value in module.state_dict().items()}
-    content = {"epoch": extra.pop("epoch", 0), "model": to_reference_names(state), **extra}
+    content = {"epoch": extra.pop("epoch", 0), "model": to_reference_names(state, name_table(module)), **extra}
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(path) as tmp:

@@ -191,3 +191,50 @@ def build_cost_volume(ref_features: Tensor, src_features: Sequence[Tensor] | Ten
     if torch.is_grad_enabled():
         return weighted_sum / weight_sum.unsqueeze(1)
     return weighted_sum.div_(weight_sum.unsqueeze(1))
+
+
+def variance_cost_volume(ref_features: Tensor, src_features: Sequence[Tensor] | Tensor, ref_proj: Tensor,
+                         src_proj: Tensor, hypotheses: Tensor) -> Tensor:
+    """CasMVSNet's cost: the variance of the views' features over each hypothesis.
+
+    Each source view is warped as CasMVSNet's authors warp it: the coordinates normalised by
+    ``(W - 1) / 2`` as in :func:`sampling_grid`, but sampled with ``align_corners=False`` (their
+    code predates ``grid_sample``'s change of default), a shift of half a pixel that their
+    weights were trained with.
+
+    Args:
+        ref_features: (B, C, H, W).
+        src_features: S source views' (B, C, H, W) features (a sequence, or a (B, S, C, H, W) tensor).
+        ref_proj: (B, 2, 4, 4) and src_proj: (B, S, 2, 4, 4) extrinsic / intrinsic stacks.
+        hypotheses: (B, D, H, W).
+
+    Returns:
+        (B, C, D, H, W): ``mean(f^2) - mean(f)^2`` over the V = S + 1 views, summed in view order.
+    """
+    batch, channels, height, width = ref_features.shape
+    num_depths = hypotheses.shape[1]
+    if isinstance(src_features, Tensor):
+        src_features = src_features.unbind(1)
+    num_views = len(src_features) + 1
+    with torch.no_grad():
+        inverse_ref = torch.inverse(combined_projection(ref_proj))
+        pixels = pixel_grid(height, width, ref_features.device)
+    volume_sum = ref_features.unsqueeze(2).repeat(1, 1, num_depths, 1, 1)
+    volume_sq_sum = volume_sum ** 2
+    for view, features in enumerate(src_features):
+        with torch.no_grad():
+            rot_pixels, trans = _relative_motion(combined_projection(src_proj[:, view]), inverse_ref, pixels)
+            grid = sampling_grid(rot_pixels, trans, hypotheses, features.shape[-2], features.shape[-1])
+        warped = F.grid_sample(features, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+        warped = warped.view(batch, channels, num_depths, height, width)
+        del grid
+        if torch.is_grad_enabled():
+            volume_sum = volume_sum + warped
+            volume_sq_sum = volume_sq_sum + warped ** 2
+        else:
+            volume_sum += warped
+            volume_sq_sum += warped.pow_(2)
+        del warped
+    if torch.is_grad_enabled():
+        return volume_sq_sum / num_views - (volume_sum / num_views) ** 2
+    return volume_sq_sum.div_(num_views).sub_(volume_sum.div_(num_views).pow_(2))

@@ -128,7 +128,7 @@ class ETMVSNet(nn.Module):
         Returns:
             4 StageOutput, stage 1 first.
         """
-        self._check_inputs(images, proj_matrices, depth_min, depth_max)
+        check_network_inputs(images, proj_matrices, depth_min, depth_max, NUM_STAGES, SIZE_MULTIPLE)
         batch, num_views, _, height, width = images.shape
         device, dtype = images.device, images.dtype
         labels = None
@@ -172,21 +172,25 @@ class ETMVSNet(nn.Module):
                                        probability=probability))
         return outputs
 
-    @staticmethod
-    def _check_inputs(images: Tensor, proj_matrices: Sequence[Tensor], depth_min: Tensor, depth_max: Tensor) -> None:
-        if images.dim() != 5 or images.shape[2] != 3:
-            raise InputError(f"images must be (B, V, 3, H, W), got {tuple(images.shape)}")
-        batch, num_views, _, height, width = images.shape
-        if num_views < 2:
-            raise InputError("at least one source view is needed")
-        if height % SIZE_MULTIPLE or width % SIZE_MULTIPLE:
-            raise InputError(f"image height and width must be multiples of {SIZE_MULTIPLE}, got {height} x {width}")
-        if len(proj_matrices) != NUM_STAGES:
-            raise InputError(f"proj_matrices needs {NUM_STAGES} tensors, got {len(proj_matrices)}")
-        for stage, proj in enumerate(proj_matrices):
-            if tuple(proj.shape) != (batch, num_views, 2, 4, 4):
-                raise InputError(f"proj_matrices[{stage}] must be ({batch}, {num_views}, 2, 4, 4), "
-                                 f"got {tuple(proj.shape)}")
-        for name, value in (("depth_min", depth_min), ("depth_max", depth_max)):
-            if tuple(value.shape) != (batch,):
-                raise InputError(f"{name} must be ({batch},), got {tuple(value.shape)}")
+
+def check_network_inputs(images: Tensor, proj_matrices: Sequence[Tensor], depth_min: Tensor, depth_max: Tensor,
+                         num_stages: int, size_multiple: int) -> None:
+    """Raise :class:`InputError` unless the inputs of a cascade network fit each other: images
+    (B, V, 3, H, W) with V >= 2 and H, W multiples of ``size_multiple``, ``num_stages``
+    projection stacks (B, V, 2, 4, 4), and (B,) depth bounds."""
+    if images.dim() != 5 or images.shape[2] != 3:
+        raise InputError(f"images must be (B, V, 3, H, W), got {tuple(images.shape)}")
+    batch, num_views, _, height, width = images.shape
+    if num_views < 2:
+        raise InputError("at least one source view is needed")
+    if height % size_multiple or width % size_multiple:
+        raise InputError(f"image height and width must be multiples of {size_multiple}, got {height} x {width}")
+    if len(proj_matrices) != num_stages:
+        raise InputError(f"proj_matrices needs {num_stages} tensors, got {len(proj_matrices)}")
+    for stage, proj in enumerate(proj_matrices):
+        if tuple(proj.shape) != (batch, num_views, 2, 4, 4):
+            raise InputError(f"proj_matrices[{stage}] must be ({batch}, {num_views}, 2, 4, 4), "
+                             f"got {tuple(proj.shape)}")
+    for name, value in (("depth_min", depth_min), ("depth_max", depth_max)):
+        if tuple(value.shape) != (batch,):
+            raise InputError(f"{name} must be ({batch},), got {tuple(value.shape)}")

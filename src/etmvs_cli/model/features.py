@@ -45,7 +45,7 @@ class ConvBnReLU2d(nn.Module):
         return F.relu(self.bn(self.conv(x)), inplace=True)
 
 
-def _encoder_level(in_channels: int, out_channels: int, first_stride: int, repeats: int) -> nn.Sequential:
+def encoder_level(in_channels: int, out_channels: int, first_stride: int, repeats: int) -> nn.Sequential:
     first_kernel = 5 if first_stride == 2 else 3
     blocks = [ConvBnReLU2d(in_channels, out_channels, first_kernel, first_stride)]
     blocks += [ConvBnReLU2d(out_channels, out_channels) for _ in range(repeats - 1)]
@@ -80,10 +80,10 @@ class FeaturePyramid(nn.Module):
         super().__init__()
         base = BASE_CHANNELS
         top = 8 * base
-        self.level0 = _encoder_level(3, base, first_stride=1, repeats=2)
-        self.level1 = _encoder_level(base, 2 * base, first_stride=2, repeats=3)
-        self.level2 = _encoder_level(2 * base, 4 * base, first_stride=2, repeats=3)
-        self.level3 = _encoder_level(4 * base, 8 * base, first_stride=2, repeats=3)
+        self.level0 = encoder_level(3, base, first_stride=1, repeats=2)
+        self.level1 = encoder_level(base, 2 * base, first_stride=2, repeats=3)
+        self.level2 = encoder_level(2 * base, 4 * base, first_stride=2, repeats=3)
+        self.level3 = encoder_level(4 * base, 8 * base, first_stride=2, repeats=3)
         self.epipolar_transformer = EpipolarTransformer(top)
         self.lateral2 = nn.Conv2d(4 * base, top, 1, bias=True)
         self.lateral1 = nn.Conv2d(2 * base, top, 1, bias=True)

@@ -152,16 +152,19 @@ class ConvBnReLU3d(nn.Module):
 
 
 class UpConvBnReLU3d(nn.Module):
-    """ConvTranspose3d (1,3,3), stride (1,2,2), no bias + BatchNorm3d + ReLU: doubles H and W."""
+    """ConvTranspose3d (no bias) + BatchNorm3d + ReLU that doubles H and W: kernel (1,3,3) and
+    stride (1,2,2), or with ``volumetric`` kernel 3x3x3 and stride 2, doubling D too."""
 
-    def __init__(self, in_channels: int, out_channels: int):
+    def __init__(self, in_channels: int, out_channels: int, volumetric: bool = False):
         super().__init__()
-        self.conv = nn.ConvTranspose3d(in_channels, out_channels, _PLANAR, stride=_PLANAR_STRIDE,
-                                       padding=_PLANAR_PADDING, output_padding=(0, 1, 1), bias=False)
+        kernel, stride, padding, output_padding = ((3, 2, 1, 1) if volumetric
+                                                   else (_PLANAR, _PLANAR_STRIDE, _PLANAR_PADDING, (0, 1, 1)))
+        self.conv = nn.ConvTranspose3d(in_channels, out_channels, kernel, stride=stride, padding=padding,
+                                       output_padding=output_padding, bias=False)
         self.bn = nn.BatchNorm3d(out_channels)
 
     def forward(self, x: Tensor) -> Tensor:
-        """(B, C_in, D, h, w) -> (B, C_out, D, 2h, 2w)."""
+        """(B, C_in, D, h, w) -> (B, C_out, D, 2h, 2w), or (B, C_out, 2D, 2h, 2w) when volumetric."""
         return F.relu(self.bn(self._transposed_conv(x)), inplace=True)
 
     def _transposed_conv(self, x: Tensor) -> Tensor:
@@ -173,7 +176,7 @@ class UpConvBnReLU3d(nn.Module):
         place in the output. One plane per call, so that the kernel, and with it the rounding,
         does not depend on how many planes there are. Each output sums the same taps.
         """
-        if torch.is_grad_enabled() or x.device.type != "cpu":
+        if torch.is_grad_enabled() or x.device.type != "cpu" or self.conv.kernel_size[0] != 1:
             return self.conv(x)
         conv = self.conv
         batch, _, depth, height, width = x.shape
@@ -186,22 +189,31 @@ class UpConvBnReLU3d(nn.Module):
 
 
 class CostRegularizer(nn.Module):
-    """Regularises a (B, G, D, H, W) cost volume into (B, D, H, W) logits over the hypotheses."""
+    """Regularises a (B, G, D, H, W) cost volume into (B, D, H, W) logits over the hypotheses.
 
-    def __init__(self, in_channels: int, base_channels: int = BASE_CHANNELS):
+    ET-MVSNet's U-Net (the module doc); with ``volumetric``, CasMVSNet's (Gu et al., CVPR 2020):
+    the same levels and skips, but every convolution 3x3x3, the down and up steps halving and
+    doubling D as well as H and W, and a 3x3x3 probability head without bias (D, H and W must
+    then be multiples of 8).
+    """
+
+    def __init__(self, in_channels: int, base_channels: int = BASE_CHANNELS, volumetric: bool = False):
         super().__init__()
         c = base_channels
-        self.in_block = ConvBnReLU3d(in_channels, c, _PLANAR, padding=_PLANAR_PADDING)
-        self.down1 = ConvBnReLU3d(c, 2 * c, _PLANAR, stride=_PLANAR_STRIDE, padding=_PLANAR_PADDING)
+        planar = {} if volumetric else {"kernel_size": _PLANAR, "padding": _PLANAR_PADDING}
+        down = {"stride": 2} if volumetric else {**planar, "stride": _PLANAR_STRIDE}
+        self.in_block = ConvBnReLU3d(in_channels, c, **planar)
+        self.down1 = ConvBnReLU3d(c, 2 * c, **down)
         self.block1 = ConvBnReLU3d(2 * c, 2 * c)
-        self.down2 = ConvBnReLU3d(2 * c, 4 * c, _PLANAR, stride=_PLANAR_STRIDE, padding=_PLANAR_PADDING)
+        self.down2 = ConvBnReLU3d(2 * c, 4 * c, **down)
         self.block2 = ConvBnReLU3d(4 * c, 4 * c)
-        self.down3 = ConvBnReLU3d(4 * c, 8 * c, _PLANAR, stride=_PLANAR_STRIDE, padding=_PLANAR_PADDING)
+        self.down3 = ConvBnReLU3d(4 * c, 8 * c, **down)
         self.block3 = ConvBnReLU3d(8 * c, 8 * c)
-        self.up2 = UpConvBnReLU3d(8 * c, 4 * c)
-        self.up1 = UpConvBnReLU3d(4 * c, 2 * c)
-        self.up0 = UpConvBnReLU3d(2 * c, c)
-        self.probability = nn.Conv3d(c, 1, 1, bias=True)
+        self.up2 = UpConvBnReLU3d(8 * c, 4 * c, volumetric)
+        self.up1 = UpConvBnReLU3d(4 * c, 2 * c, volumetric)
+        self.up0 = UpConvBnReLU3d(2 * c, c, volumetric)
+        self.probability = (nn.Conv3d(c, 1, 3, padding=1, bias=False) if volumetric
+                            else nn.Conv3d(c, 1, 1, bias=True))
 
     def forward(self, cost: Tensor) -> Tensor:
         """(B, G, D, H, W) -> (B, D, H, W) logits."""

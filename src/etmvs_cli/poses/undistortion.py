@@ -26,7 +26,6 @@ import numpy as np
 from etmvs_cli.errors import InputError
 from etmvs_cli.io.atomic import atomic_path, write_failed
 
-
 #: Camera models without lens distortion: COLMAP's undistorter copies their photos as they are.
 PINHOLE_MODELS = ("SIMPLE_PINHOLE", "PINHOLE")
 

@@ -104,12 +104,25 @@ def calibrate(model: torch.nn.Module, samples, device: torch.device | str = "cpu
 
 
 def predict_stages(model: torch.nn.Module, sample: dict, device: torch.device) -> list:
-    """The four :class:`~etmvs_cli.model.etmvsnet.StageOutput` (batch of one, on ``device``,
-    stage 1 first) of ``model`` on one training-loader sample (with its epipolar labels)."""
+    """The :class:`~etmvs_cli.model.etmvsnet.StageOutput` list (batch of one, on ``device``,
+    stage 1 first) of ``model`` on one training-loader sample (ET-MVSNet's four stages, with its
+    epipolar labels). A CasMVSNet gets its three stages' projections made from the sample's
+    full-resolution one (and computes its own epipolar labels)."""
+    from etmvs_cli.geometry.cameras import CASMVSNET_LAYOUT
+    from etmvs_cli.model import CasMVSNet
+
+    projections, labels = sample["proj_matrices"], [[r[None], s[None]] for r, s in sample["epipolar_labels"]]
+    if isinstance(model, CasMVSNet):
+        full = projections[-1]
+        projections, labels = [], None
+        for scale in CASMVSNET_LAYOUT.stage_scales:
+            stage = full.clone()
+            stage[:, 1, :2, :] = full[:, 1, :2, :] * scale
+            projections.append(stage)
     with torch.inference_mode():
-        return model(sample["images"][None].to(device), [p[None].to(device) for p in sample["proj_matrices"]],
+        return model(sample["images"][None].to(device), [p[None].to(device) for p in projections],
                      sample["depth_min"].reshape(1).to(device), sample["depth_max"].reshape(1).to(device),
-                     epipolar_labels=[[r[None], s[None]] for r, s in sample["epipolar_labels"]])
+                     epipolar_labels=labels)
 
 
 def predict_sample(model: torch.nn.Module, sample: dict, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:

@@ -39,10 +39,12 @@ from torch.utils.data import DataLoader
 from etmvs_cli.device import resolve_device
 from etmvs_cli.errors import CheckpointError, InputError, TrainingError
 from etmvs_cli.io.atomic import write_text_atomic
-from etmvs_cli.model import ETMVSNet, load_checkpoint, save_checkpoint
+from etmvs_cli.model import load_checkpoint, save_checkpoint
+from etmvs_cli.model.checkpoint import architecture_name
+from etmvs_cli.model.networks import ARCHITECTURES, build_network, epipolar_grid_downscale, input_layout
 from etmvs_cli.model.etmvsnet import AUTHORS_DEPTH_RATIOS, AUTHORS_NDEPTHS
 from etmvs_cli.training.datasets import MVSTrainingDataset, SampleOptions, open_layout
-from etmvs_cli.training.loss import cascade_loss
+from etmvs_cli.training.loss import training_loss
 from etmvs_cli.training.metrics import depth_metrics, stage_range_misses
 from etmvs_cli.training.plot import plot_curves
 from etmvs_cli.training.sampler import EpochSampler
@@ -70,8 +72,10 @@ class TrainConfig:
     posed scenes without depth (MVSNet layout) trained on with the losses of
     :mod:`etmvs_cli.training.self_supervised`, weighted by ``self_supervised_weight``: with
     ``data`` each step adds one pair of their views to the supervised batch's loss; with
-    ``data`` ``None`` they are the whole training set. ``ndepths``, ``depth_ratios``: the
-    depth hypotheses per cascade stage the network is trained and validated with.
+    ``data`` ``None`` they are the whole training set. ``arch``: the network
+    (:data:`etmvs_cli.model.networks.ARCHITECTURES`), trained with its authors' loss
+    (:func:`etmvs_cli.training.loss.training_loss`). ``ndepths``, ``depth_ratios``: the depth
+    hypotheses per cascade stage the network is trained and validated with.
     """
 
     data: str | None
@@ -107,6 +111,7 @@ class TrainConfig:
     self_supervised_weight: float = 1.0
     ndepths: tuple[int, ...] = AUTHORS_NDEPTHS
     depth_ratios: tuple[float, ...] = AUTHORS_DEPTH_RATIOS
+    arch: str = "etmvsnet"
 
     def validate(self) -> None:
         if not self.data and not self.self_supervised:
@@ -117,9 +122,13 @@ class TrainConfig:
             raise InputError(f"--lr must be positive, got {self.lr}")
         if self.max_minutes is not None and self.max_minutes <= 0:
             raise InputError(f"--max-minutes must be positive, got {self.max_minutes}")
-        problem = hypotheses_problem(self.ndepths, self.depth_ratios)
+        if self.arch not in ARCHITECTURES:
+            raise InputError(f"--arch must be one of {', '.join(ARCHITECTURES)}, got {self.arch!r}")
+        problem = hypotheses_problem(self.ndepths, self.depth_ratios, architecture=self.arch)
         if problem:
             raise InputError(problem)
+        if self.self_supervised and self.arch != "etmvsnet":
+            raise InputError("--self-supervised trains ET-MVSNet only; leave it out for CasMVSNet")
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -215,8 +224,11 @@ def _forward(model: torch.nn.Module, batch: dict) -> list:
 
 
 def _sample_options(config: TrainConfig, robust: bool) -> SampleOptions:
+    labels_at = epipolar_grid_downscale(config.arch)
     return SampleOptions(num_views=config.views, height=config.height, width=config.width, robust=robust,
-                         colour_jitter=0.5 if robust else 0.0, seed=config.seed, crop=config.crop)
+                         colour_jitter=0.5 if robust else 0.0, seed=config.seed, crop=config.crop,
+                         layout=input_layout(config.arch), epipolar_labels=labels_at is not None,
+                         label_downscale=labels_at or 8)
 
 
 def _dataset(config: TrainConfig, root: str, list_file: str | None, robust: bool) -> MVSTrainingDataset:
@@ -260,7 +272,7 @@ def validate(model: torch.nn.Module, loader: DataLoader, device: torch.device, a
         batch = _to_device(batch, device)
         with autocast:
             outputs = _forward(module, batch)
-        total, per_stage = cascade_loss(outputs, batch["depth"], batch["mask"])
+        total, per_stage = training_loss(architecture_name(module))(outputs, batch["depth"], batch["mask"])
         misses = stage_range_misses(outputs, batch["depth"], batch["mask"])
         metrics = depth_metrics(outputs[-1].depth.float(), batch["depth"][-1], batch["mask"][-1])
         count = int(metrics.pop("valid_pixels", 0))
@@ -302,7 +314,8 @@ class _Run:
         if self.steps_per_epoch < 1:
             raise InputError(f"the training set has {len(self.train_set)} samples, fewer than one batch of "
                              f"{config.batch_size} per process ({self.ctx.world} processes)")
-        self.model = ETMVSNet(ndepths=config.ndepths, depth_ratios=config.depth_ratios).to(self.device)
+        self.model = build_network(config.arch, config.ndepths, config.depth_ratios).to(self.device)
+        self.loss = training_loss(config.arch)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=config.lr, betas=(0.9, 0.999))
         self.step, self.epoch, self.epoch_step, self.elapsed_before = 0, 0, 0, 0.0
         if resume:
@@ -402,7 +415,7 @@ class _Run:
             batch = join_pair_batch(batch)
         with self.autocast:
             outputs = _forward(self.net, batch)
-        total, per_stage = cascade_loss(outputs, batch["depth"], batch["mask"])
+        total, per_stage = self.loss(outputs, batch["depth"], batch["mask"])
         if self.posed is not None:
             posed = batch if self.train_set is self.posed else join_pair_batch(_to_device(next(self._posed()),
                                                                                        self.device))
@@ -469,7 +482,7 @@ class _Run:
         now = time.monotonic()
         record = {"kind": "train", "step": self.step, "epoch": round(self.epoch_progress(), 4),
                   "lr": self.optimizer.param_groups[0]["lr"], "loss": float(mean[0]),
-                  **{f"loss_stage{s}": float(mean[s]) for s in range(1, 5)},
+                  **{f"loss_stage{s}": float(mean[s]) for s in range(1, len(mean))},
                   "samples_per_s": len(self.window) * self.config.batch_size * self.ctx.world
                   / max(now - self.window_start, 1e-9),
                   "elapsed_s": round(self.elapsed(), 2), **self.window_metrics}

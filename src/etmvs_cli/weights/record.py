@@ -26,7 +26,11 @@ from pathlib import Path
 
 from etmvs_cli.errors import CheckpointError, InputError
 from etmvs_cli.io.atomic import write_text_atomic
+from etmvs_cli.model import casmvsnet
 from etmvs_cli.model.etmvsnet import AUTHORS_DEPTH_RATIOS, AUTHORS_NDEPTHS, NUM_STAGES
+
+#: Cascade stages of each architecture (:data:`etmvs_cli.model.networks.ARCHITECTURES`).
+ARCHITECTURE_STAGES = {"etmvsnet": NUM_STAGES, "casmvsnet": casmvsnet.NUM_STAGES, "casmvsnet+et": casmvsnet.NUM_STAGES}
 
 #: The record ``etmvs depth`` writes beside its depth maps.
 WEIGHTS_RECORD = "weights.json"
@@ -77,21 +81,38 @@ class Hypotheses:
     def record(self) -> dict:
         return {"ndepths": list(self.ndepths), "depth_ratios": list(self.depth_ratios)}
 
+    @classmethod
+    def authors(cls, architecture: str = "etmvsnet") -> Hypotheses:
+        """The authors' DTU test setting of ``architecture`` (CasMVSNet's 48,32,8 / 4,2,1 for
+        both CasMVSNet and CasMVSNet+ET)."""
+        if architecture == "etmvsnet":
+            return cls()
+        return cls(casmvsnet.AUTHORS_NDEPTHS, casmvsnet.AUTHORS_DEPTH_RATIOS)
 
-def hypotheses_problem(ndepths, depth_ratios, names: tuple[str, str] = ("--ndepths", "--depth-ratios")) -> str | None:
+
+def hypotheses_problem(ndepths, depth_ratios, names: tuple[str, str] = ("--ndepths", "--depth-ratios"),
+                       architecture: str = "etmvsnet") -> str | None:
     """What keeps per-stage ``ndepths`` / ``depth_ratios`` (either ``None``: not given, not
-    checked) from running: each needs :data:`NUM_STAGES` values, at least 3 hypotheses a stage
-    and positive ratios. ``names``: what the message calls the two. ``None`` when they fit."""
-    if ndepths is not None and (len(ndepths) != NUM_STAGES or min(ndepths) < 3):
-        return f"{names[0]} needs {NUM_STAGES} values of at least 3, got {list(ndepths)}"
-    if depth_ratios is not None and (len(depth_ratios) != NUM_STAGES or min(depth_ratios) <= 0):
-        return f"{names[1]} needs {NUM_STAGES} positive values, got {list(depth_ratios)}"
+    checked) from running on ``architecture``: each needs a value per stage, at least 3
+    hypotheses a stage (for CasMVSNet a multiple of 8) and positive ratios. ``names``: what the
+    message calls the two. ``None`` when they fit."""
+    stages = ARCHITECTURE_STAGES[architecture]
+    network = "" if architecture == "etmvsnet" else f" for {architecture}"
+    if ndepths is not None and (len(ndepths) != stages or min(ndepths) < 3):
+        return f"{names[0]} needs {stages} values of at least 3{network}, got {list(ndepths)}"
+    if ndepths is not None and architecture != "etmvsnet" and any(d % 8 for d in ndepths):
+        return f"{names[0]} needs multiples of 8 for {architecture} (its regularisers halve them 3 times), " \
+               f"got {list(ndepths)}"
+    if depth_ratios is not None and (len(depth_ratios) != stages or min(depth_ratios) <= 0):
+        return f"{names[1]} needs {stages} positive values{network}, got {list(depth_ratios)}"
     return None
 
 
-def checkpoint_hypotheses(card: dict | None, origin: str | Path = "checkpoint") -> Hypotheses | None:
+def checkpoint_hypotheses(card: dict | None, origin: str | Path = "checkpoint",
+                          architecture: str = "etmvsnet") -> Hypotheses | None:
     """The hypotheses a weights card recommends, or ``None`` when it names none;
-    :class:`CheckpointError` naming ``origin`` when the entry is malformed."""
+    :class:`CheckpointError` naming ``origin`` when the entry is malformed or does not fit
+    ``architecture``."""
     entry = (card or {}).get("hypotheses")
     if entry is None:
         return None
@@ -101,15 +122,16 @@ def checkpoint_hypotheses(card: dict | None, origin: str | Path = "checkpoint") 
     except (TypeError, KeyError, ValueError) as exc:
         raise CheckpointError(f"{origin}: the card's hypotheses are not {{ndepths: [...], depth_ratios: [...]}}: "
                               f"{entry!r}") from exc
-    problem = hypotheses_problem(ndepths, ratios, names=("ndepths", "depth_ratios"))
+    problem = hypotheses_problem(ndepths, ratios, names=("ndepths", "depth_ratios"), architecture=architecture)
     if problem:
         raise CheckpointError(f"{origin}: the card's hypotheses do not fit the network: {problem}")
     return Hypotheses(ndepths, ratios)
 
 
-def recommended_hypotheses(checkpoint: str | Path) -> Hypotheses:
-    """What ``checkpoint`` is run with by default: its card's hypotheses, else the authors'."""
-    return checkpoint_hypotheses(read_card(checkpoint), checkpoint) or Hypotheses()
+def recommended_hypotheses(checkpoint: str | Path, architecture: str = "etmvsnet") -> Hypotheses:
+    """What ``checkpoint`` (of ``architecture``) is run with by default: its card's hypotheses,
+    else the authors'."""
+    return checkpoint_hypotheses(read_card(checkpoint), checkpoint, architecture) or Hypotheses.authors(architecture)
 
 
 def read_card(checkpoint: str | Path) -> dict:
@@ -122,15 +144,17 @@ def read_card(checkpoint: str | Path) -> dict:
     return card if isinstance(card, dict) else {}
 
 
-def weights_record(checkpoint: str | Path, hypotheses: Hypotheses | None = None, card: dict | None = None) -> dict:
+def weights_record(checkpoint: str | Path, hypotheses: Hypotheses | None = None, card: dict | None = None,
+                   architecture: str = "etmvsnet") -> dict:
     """What ``weights.json`` says of depth maps made by ``checkpoint``: the file, its card's
-    name, the ``hypotheses`` they were made with (default: what the card recommends) and its
-    recommended fusion threshold and rule (``null`` when the card has none). ``card``: the
-    checkpoint's card when already read. :class:`CheckpointError` when the card is malformed,
-    so a run can fail before any output."""
+    name, the network's ``architecture``, the ``hypotheses`` they were made with (default: what
+    the card recommends) and its recommended fusion threshold and rule (``null`` when the card
+    has none). ``card``: the checkpoint's card when already read. :class:`CheckpointError` when
+    the card is malformed, so a run can fail before any output."""
     card = read_card(checkpoint) if card is None else card
-    hypotheses = hypotheses or checkpoint_hypotheses(card, checkpoint) or Hypotheses()
-    return {"weights": str(checkpoint), "name": card.get("name"), "hypotheses": hypotheses.record(),
+    hypotheses = hypotheses or checkpoint_hypotheses(card, checkpoint, architecture) or Hypotheses.authors(architecture)
+    return {"weights": str(checkpoint), "name": card.get("name"), "architecture": architecture,
+            "hypotheses": hypotheses.record(),
             "fusion_conf": checkpoint_fusion_conf(card), "fusion_rule": checkpoint_fusion_rule(card, checkpoint)}
 
 

@@ -22,7 +22,14 @@ import torch
 from torch.utils.data import Dataset
 
 from etmvs_cli.errors import InputError
-from etmvs_cli.geometry.cameras import SIZE_BASE, STAGE_SCALES, scale_intrinsic, stage_projections
+from etmvs_cli.geometry.cameras import (
+    ETMVSNET_LAYOUT,
+    SIZE_BASE,
+    STAGE_SCALES,
+    InputLayout,
+    scale_intrinsic,
+    stage_projections,
+)
 from etmvs_cli.io.mvsnet import CamFile, PairEntry
 
 
@@ -95,7 +102,9 @@ class SampleOptions:
     smaller than the window are scaled up to cover it. ``robust``: random sources among the
     pair line and a random scene scale in ``scale_range`` (else the first sources, scale 1).
     ``colour_jitter``: brightness and contrast factors drawn in ``[1 - j, 1 + j]`` per view,
-    applied in random order.
+    applied in random order. ``layout``: the network's stages (projections and depth targets
+    per stage, ET-MVSNet's four by default); ``epipolar_labels`` at 1 / ``label_downscale`` of
+    the input (the first stage's grid).
     """
 
     num_views: int = 5
@@ -107,6 +116,8 @@ class SampleOptions:
     epipolar_labels: bool = True
     seed: int = 0
     crop: str = "scaled"
+    layout: InputLayout = ETMVSNET_LAYOUT
+    label_downscale: int = 8
 
     def __post_init__(self) -> None:
         if self.crop not in CROP_MODES:
@@ -184,11 +195,13 @@ def fit_to_size(image: np.ndarray, intrinsic: np.ndarray, size: tuple[int, int],
     return np.ascontiguousarray(image), intrinsic
 
 
-def stage_targets(depth: np.ndarray, mask: np.ndarray) -> tuple[list[np.ndarray], list[np.ndarray]]:
-    """Per-stage targets (1/8, 1/4, 1/2, 1) of an (H, W) depth and mask, nearest-neighbour."""
+def stage_targets(depth: np.ndarray, mask: np.ndarray,
+                  scales: tuple[float, ...] = STAGE_SCALES) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Per-stage targets (at ``scales``, ET-MVSNet's 1/8, 1/4, 1/2, 1 by default) of an (H, W)
+    depth and mask, nearest-neighbour."""
     height, width = depth.shape
     depths, masks = [], []
-    for scale in STAGE_SCALES:
+    for scale in scales:
         size = (int(width * scale), int(height * scale))
         if scale == 1.0:
             depths.append(depth)
@@ -215,10 +228,11 @@ class MVSTrainingDataset(Dataset):
     yields): the random choices of a sample depend only on ``(seed, epoch, index)``, so a run is
     reproducible whatever the number of loader workers and processes.
 
-    An item is a dict: ``images`` (V, 3, H, W) float32; ``proj_matrices`` list of 4 (V, 2, 4, 4);
-    ``depth_min``, ``depth_max`` () float32; ``depth``, ``mask`` lists of 4 (H_s, W_s) float32,
-    stage 1 first; ``epipolar_labels`` (with ``options.epipolar_labels``) a list of V-1
-    ``[ref, src]`` (H/8, W/8) int64; ``scene`` str, ``view_ids`` (V,) int64.
+    An item is a dict: ``images`` (V, 3, H, W) float32; ``proj_matrices`` list of one (V, 2, 4, 4)
+    per stage; ``depth_min``, ``depth_max`` () float32; ``depth``, ``mask`` lists of one (H_s, W_s)
+    float32 per stage, stage 1 first; ``epipolar_labels`` (with ``options.epipolar_labels``) a
+    list of V-1 ``[ref, src]`` (H/8, W/8) int64 (H/``label_downscale``); ``scene`` str,
+    ``view_ids`` (V,) int64.
     """
 
     def __init__(self, layout: Layout, options: SampleOptions, specs: list[SampleSpec] | None = None):
@@ -271,8 +285,8 @@ class MVSTrainingDataset(Dataset):
         mask = (mask > 0) & np.isfinite(depth) & (depth > 0)
         depth = np.where(mask, depth, 0.0).astype(np.float32)
         d_min, d_max = self.layout.depth_bounds(spec, ref_cam)
-        projections = stage_projections(np.stack(extrinsics), np.stack(intrinsics))
-        depths, masks = stage_targets(depth, mask)
+        projections = stage_projections(np.stack(extrinsics), np.stack(intrinsics), options.layout.stage_scales)
+        depths, masks = stage_targets(depth, mask, options.layout.stage_scales)
         sample = {
             "images": torch.from_numpy(np.ascontiguousarray(np.stack(images))),
             "proj_matrices": [torch.from_numpy(p) for p in projections],
@@ -284,7 +298,8 @@ class MVSTrainingDataset(Dataset):
             "view_ids": torch.tensor(view_ids, dtype=torch.int64),
         }
         if options.epipolar_labels:
-            sample["epipolar_labels"] = epipolar_labels(projections[0], size[0] // 8, size[1] // 8)
+            sample["epipolar_labels"] = epipolar_labels(projections[0], size[0] // options.label_downscale,
+                                                        size[1] // options.label_downscale)
         return sample
 
 

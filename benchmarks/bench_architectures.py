@@ -1,0 +1,165 @@
+"""ET-MVSNet, CasMVSNet and CasMVSNet+ET side by side (the compatibility table of ET-MVSNet's paper).
+
+Quality: every checkpoint given (``--weights``, repeatable; the network is read from each) and the
+classical ZNCC plane sweep of ``bench_weights.py`` on a real MVSNet-layout scene with ground-truth
+depth (default ``../shared/data/middlebury2003_cones``, a real stereo pair kept for measuring
+only), each at its network's default input (the authors' test loaders) and hypotheses: the share
+of pixels within 1 % and 2 % of the true depth, the mean relative error, seconds per view and the
+peak RSS of the process that ran it (each method in a child process of its own).
+
+Speed (``--speed``): the three networks, untrained (their speed does not depend on the weights),
+alternately for ``--rounds`` rounds on the dino scene at one resolution and number of views:
+every forward pass's seconds, the median ratio against ET-MVSNet, and each child's peak RSS.
+
+The held-out synthetic figures come from ``bench_weights.py --weights A --compare B --compare C``.
+
+    python benchmarks/bench_architectures.py --weights runs/et/weights.ckpt --weights runs/cas/weights.ckpt
+    python benchmarks/bench_architectures.py --speed --size 448x640 --views 5 --rounds 3
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing
+import resource
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from bench_weights import plane_sweep_zncc  # noqa: E402
+
+from etmvs_cli.depth import DepthOptions, input_layout, load_model, predict, resolve_architecture  # noqa: E402
+from etmvs_cli.evaluation.depth_metrics import depth_error_metrics  # noqa: E402
+from etmvs_cli.model.networks import ARCHITECTURES, DISPLAY_NAMES, build_network  # noqa: E402
+from etmvs_cli.scene import Scene  # noqa: E402
+from etmvs_cli.weights.record import Hypotheses  # noqa: E402
+
+SHARED = Path(__file__).resolve().parents[2] / "shared"
+DEFAULT_REAL = SHARED / "data" / "middlebury2003_cones"
+DINO = SHARED / "reference" / "fixtures" / "scene_dino"
+
+
+def peak_rss_mib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def in_child(function, *args):
+    """``function(*args)`` in a child process (its own peak RSS), returning what it returns."""
+    with multiprocessing.get_context("fork").Pool(1) as pool:
+        return pool.apply(function, args)
+
+
+def score_method(scene_dir: Path, weights: Path | None, num_views: int, max_size: tuple[int, int], threads: int):
+    """``(name, metrics, seconds per view, peak RSS MiB)`` of one checkpoint, or the plane sweep
+    for ``weights`` None, on every view of the scene that has ``depth_gt/``."""
+    torch.set_num_threads(threads)
+    scene = Scene(scene_dir)
+    device = torch.device("cpu")
+    if weights is not None:
+        options = DepthOptions(weights=weights, num_views=num_views, max_height=max_size[0], max_width=max_size[1])
+        architecture = resolve_architecture(options, weights)
+        model = load_model(options, device)
+        name = f"{DISPLAY_NAMES[architecture]} ({weights.parent.name}/{weights.name})"
+        layout = input_layout(architecture)
+    else:
+        name, layout = "plane sweep (ZNCC 7x7)", input_layout("etmvsnet")
+    totals = {"pixels": 0, "within_1pct": 0.0, "within_2pct": 0.0, "rel_error": 0.0}
+    seconds = 0.0
+    views = [v for v in scene.view_ids if (scene_dir / "depth_gt" / f"{v:08d}.npy").is_file()]
+    for view in views:
+        view_set = scene.load_views(view, num_views, max_size[1], max_size[0], 192, 1.06, layout)
+        started = time.perf_counter()
+        if weights is not None:
+            depth, _ = predict(model, view_set, device)
+        else:
+            full = torch.from_numpy(view_set.proj_matrices[-1])
+            depth = plane_sweep_zncc(torch.from_numpy(view_set.images), full, view_set.depth_min,
+                                     view_set.depth_max).numpy()
+        seconds += time.perf_counter() - started
+        truth = np.load(scene_dir / "depth_gt" / f"{view:08d}.npy").astype(np.float32)
+        truth = cv2.resize(truth, (depth.shape[1], depth.shape[0]), interpolation=cv2.INTER_NEAREST)
+        metrics = depth_error_metrics(torch.from_numpy(np.ascontiguousarray(depth)), torch.from_numpy(truth),
+                                      torch.from_numpy(truth > 0))
+        count = metrics["valid_pixels"]
+        totals["pixels"] += count
+        for key in ("within_1pct", "within_2pct", "rel_error"):
+            totals[key] += metrics[key] * count
+    for key in ("within_1pct", "within_2pct", "rel_error"):
+        totals[key] /= max(totals["pixels"], 1)
+    return name, totals, seconds / max(len(views), 1), peak_rss_mib()
+
+
+def time_forward(architecture: str, size: tuple[int, int], num_views: int, threads: int, passes: int):
+    """Seconds of ``passes`` forward passes of the untrained ``architecture`` on dino view 0, and peak RSS."""
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    hypotheses = Hypotheses.authors(architecture)
+    from etmvs_cli.model.inference import prepare_for_inference
+
+    model = prepare_for_inference(build_network(architecture, hypotheses.ndepths, hypotheses.depth_ratios))
+    view_set = Scene(DINO).load_views(0, num_views, size[1], size[0], 192, 1.06, input_layout(architecture))
+    times = []
+    for _ in range(passes):
+        started = time.perf_counter()
+        predict(model, view_set, torch.device("cpu"))
+        times.append(time.perf_counter() - started)
+    return times, view_set.images.shape[-2:], peak_rss_mib()
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--weights", type=Path, action="append", default=[], help="a checkpoint (repeatable)")
+    parser.add_argument("--real", type=Path, default=DEFAULT_REAL, help="MVSNet-layout scene with depth_gt/")
+    parser.add_argument("--views", type=int, default=None, help="views per estimate (default: 2 for quality, 5 for speed)")
+    parser.add_argument("--max-size", default="864x1152", help="largest network input HEIGHTxWIDTH (quality)")
+    parser.add_argument("--no-plane-sweep", action="store_true")
+    parser.add_argument("--speed", action="store_true", help="time the three networks instead")
+    parser.add_argument("--size", default="448x640", help="HEIGHTxWIDTH for --speed")
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args()
+
+    if args.speed:
+        size = tuple(int(v) for v in args.size.lower().split("x"))
+        views = args.views or 5
+        if not DINO.is_dir():
+            raise SystemExit(f"skipped: {DINO} is absent (../shared ships beside the checkout)")
+        times: dict[str, list[float]] = {a: [] for a in ARCHITECTURES}
+        peaks: dict[str, float] = {}
+        for round_index in range(args.rounds):
+            for architecture in ARCHITECTURES:
+                seconds, shape, peak = in_child(time_forward, architecture, size, views, args.threads, 1)
+                times[architecture] += seconds
+                peaks[architecture] = max(peaks.get(architecture, 0.0), peak)
+                print(f"round {round_index + 1} {DISPLAY_NAMES[architecture]:<13} {shape[1]} x {shape[0]}, "
+                      f"{views} views: {seconds[0]:.2f} s, peak RSS {peak:.0f} MiB", flush=True)
+        base = statistics.median(times["etmvsnet"])
+        for architecture in ARCHITECTURES:
+            median = statistics.median(times[architecture])
+            print(f"{DISPLAY_NAMES[architecture]:<13} median {median:.2f} s ({median / base:.2f}x ET-MVSNet), "
+                  f"peak RSS {peaks[architecture]:.0f} MiB")
+        return 0
+
+    if not (args.real / "depth_gt").is_dir():
+        raise SystemExit(f"skipped: {args.real}/depth_gt is absent")
+    max_size = tuple(int(v) for v in args.max_size.lower().split("x"))
+    views = args.views or 2
+    methods = [*args.weights] + ([] if args.no_plane_sweep else [None])
+    print(f"{args.real}: {views} views per estimate, input at most {max_size[1]} x {max_size[0]}")
+    print(f"{'method':<52} {'within 1%':>10} {'within 2%':>10} {'mean rel err':>13} {'s/view':>7} {'peak MiB':>9}")
+    for weights in methods:
+        name, metrics, seconds, peak = in_child(score_method, args.real, weights, views, max_size, args.threads)
+        print(f"{name:<52} {metrics['within_1pct']:>10.4f} {metrics['within_2pct']:>10.4f} "
+              f"{metrics['rel_error']:>13.4f} {seconds:>7.2f} {peak:>9.0f}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
