@@ -1,11 +1,13 @@
 """ET-MVSNet, CasMVSNet and CasMVSNet+ET side by side (the compatibility table of ET-MVSNet's paper).
 
 Quality: every checkpoint given (``--weights``, repeatable; the network is read from each) and the
-classical ZNCC plane sweep of ``bench_weights.py`` on a real MVSNet-layout scene with ground-truth
-depth (default ``../shared/data/middlebury2003_cones``, a real stereo pair kept for measuring
-only), each at its network's default input (the authors' test loaders) and hypotheses: the share
-of pixels within 1 % and 2 % of the true depth, the mean relative error, seconds per view and the
-peak RSS of the process that ran it (each method in a child process of its own).
+classical ZNCC plane sweep of ``bench_weights.py`` on real MVSNet-layout scenes with ground-truth
+depth (``--real``, repeatable; default ``../shared/data/middlebury2003_cones``, a real stereo pair
+kept for measuring only; ``--middlebury2005 DIR`` adds the six Middlebury 2005 pairs, converted
+by :mod:`etmvs_cli.io.middlebury_stereo`), each at its network's default input (the authors' test
+loaders) and hypotheses: per scene and pooled over the pixels of all, the share of pixels within
+1 % and 2 % of the true depth, the mean relative error, seconds per view and the peak RSS of the
+process that ran it (each method and scene in a child process of its own).
 
 Speed (``--speed``): the three networks, untrained (their speed does not depend on the weights),
 alternately for ``--rounds`` rounds on the dino scene at one resolution and number of views:
@@ -14,6 +16,7 @@ every forward pass's seconds, the median ratio against ET-MVSNet, and each child
 The held-out synthetic figures come from ``bench_weights.py --weights A --compare B --compare C``.
 
     python benchmarks/bench_architectures.py --weights runs/et/weights.ckpt --weights runs/cas/weights.ckpt
+    python benchmarks/bench_architectures.py --weights W.ckpt --middlebury2005 ../shared/data/middlebury2005
     python benchmarks/bench_architectures.py --speed --size 448x640 --views 5 --rounds 3
 """
 
@@ -24,6 +27,7 @@ import multiprocessing
 import resource
 import statistics
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -37,6 +41,7 @@ from bench_weights import plane_sweep_zncc  # noqa: E402
 
 from etmvs_cli.depth import DepthOptions, input_layout, load_model, predict, resolve_architecture  # noqa: E402
 from etmvs_cli.evaluation.depth_metrics import depth_error_metrics  # noqa: E402
+from etmvs_cli.io.middlebury_stereo import write_pair_scene  # noqa: E402
 from etmvs_cli.model.networks import ARCHITECTURES, DISPLAY_NAMES, build_network  # noqa: E402
 from etmvs_cli.scene import Scene  # noqa: E402
 from etmvs_cli.weights.record import Hypotheses  # noqa: E402
@@ -116,7 +121,9 @@ def time_forward(architecture: str, size: tuple[int, int], num_views: int, threa
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--weights", type=Path, action="append", default=[], help="a checkpoint (repeatable)")
-    parser.add_argument("--real", type=Path, default=DEFAULT_REAL, help="MVSNet-layout scene with depth_gt/")
+    parser.add_argument("--real", type=Path, action="append", default=[],
+                        help="MVSNet-layout scene with depth_gt/ (repeatable; default: middlebury2003_cones)")
+    parser.add_argument("--middlebury2005", type=Path, default=None, help="folder of Middlebury 2005 pairs to add")
     parser.add_argument("--views", type=int, default=None, help="views per estimate (default: 2 for quality, 5 for speed)")
     parser.add_argument("--max-size", default="864x1152", help="largest network input HEIGHTxWIDTH (quality)")
     parser.add_argument("--no-plane-sweep", action="store_true")
@@ -147,17 +154,36 @@ def main() -> int:
                   f"peak RSS {peaks[architecture]:.0f} MiB")
         return 0
 
-    if not (args.real / "depth_gt").is_dir():
-        raise SystemExit(f"skipped: {args.real}/depth_gt is absent")
+    scenes = list(args.real) or [DEFAULT_REAL]
+    work = tempfile.TemporaryDirectory()
+    if args.middlebury2005 is not None:
+        for pair in sorted(p for p in args.middlebury2005.iterdir() if (p / "disp1.png").is_file()):
+            scenes.append(write_pair_scene(pair, Path(work.name) / pair.name))
+    for scene in scenes:
+        if not (scene / "depth_gt").is_dir():
+            raise SystemExit(f"skipped: {scene}/depth_gt is absent")
     max_size = tuple(int(v) for v in args.max_size.lower().split("x"))
     views = args.views or 2
     methods = [*args.weights] + ([] if args.no_plane_sweep else [None])
-    print(f"{args.real}: {views} views per estimate, input at most {max_size[1]} x {max_size[0]}")
-    print(f"{'method':<52} {'within 1%':>10} {'within 2%':>10} {'mean rel err':>13} {'s/view':>7} {'peak MiB':>9}")
-    for weights in methods:
-        name, metrics, seconds, peak = in_child(score_method, args.real, weights, views, max_size, args.threads)
-        print(f"{name:<52} {metrics['within_1pct']:>10.4f} {metrics['within_2pct']:>10.4f} "
-              f"{metrics['rel_error']:>13.4f} {seconds:>7.2f} {peak:>9.0f}", flush=True)
+    print(f"{len(scenes)} scene(s): {views} views per estimate, input at most {max_size[1]} x {max_size[0]}")
+    print(f"{'scene':<12} {'method':<52} {'within 1%':>10} {'within 2%':>10} {'mean rel err':>13} {'s/view':>7} "
+          f"{'peak MiB':>9}")
+    pooled: dict[str, dict] = {}
+    for scene in scenes:
+        for weights in methods:
+            name, metrics, seconds, peak = in_child(score_method, scene, weights, views, max_size, args.threads)
+            print(f"{scene.name[:12]:<12} {name:<52} {metrics['within_1pct']:>10.4f} {metrics['within_2pct']:>10.4f} "
+                  f"{metrics['rel_error']:>13.4f} {seconds:>7.2f} {peak:>9.0f}", flush=True)
+            total = pooled.setdefault(name, {"pixels": 0, "within_1pct": 0.0, "within_2pct": 0.0, "rel_error": 0.0})
+            total["pixels"] += metrics["pixels"]
+            for key in ("within_1pct", "within_2pct", "rel_error"):
+                total[key] += metrics[key] * metrics["pixels"]
+    if len(scenes) > 1:
+        for name, total in pooled.items():
+            count = max(total["pixels"], 1)
+            print(f"{'all':<12} {name:<52} {total['within_1pct'] / count:>10.4f} {total['within_2pct'] / count:>10.4f} "
+                  f"{total['rel_error'] / count:>13.4f}")
+    work.cleanup()
     return 0
 
 
