@@ -22,7 +22,7 @@ PAIRS = SHARED / "data" / "middlebury2005"
 def art_scene(tmp_path_factory):
     if not (PAIRS / "Art").is_dir():
         pytest.skip("../shared/data/middlebury2005 is absent")
-    return write_pair_scene(PAIRS / "Art", tmp_path_factory.mktemp("art"))
+    return write_pair_scene(PAIRS / "Art", tmp_path_factory.mktemp("pairs") / "Art")
 
 
 def test_the_scene_reproduces_the_ground_truth_disparity(art_scene):
@@ -50,6 +50,31 @@ def test_the_scene_reproduces_the_ground_truth_disparity(art_scene):
     error = np.abs(warped - view1).mean(axis=2)[rows, cols].mean()
     unwarped = np.abs(view5 - view1).mean(axis=2)[rows, cols].mean()
     assert error < 0.35 * unwarped
+
+
+def test_view_5_depth_lands_where_its_disparity_says(art_scene):
+    ref, src = (read_cam(art_scene / "cams" / f"{v:08d}_cam.txt") for v in (1, 0))
+    depth = np.load(art_scene / "depth_gt" / "00000001.npy")
+    stored = cv2.imread(str(PAIRS / "Art" / "disp5.png"), cv2.IMREAD_UNCHANGED).astype(np.float64)
+    rows, cols = np.nonzero(depth > 0)
+    z = depth[rows, cols].astype(np.float64)
+    k_ref, k_src = ref.intrinsic.astype(np.float64), src.intrinsic.astype(np.float64)
+    camera = np.stack([(cols - k_ref[0, 2]) * z / k_ref[0, 0], (rows - k_ref[1, 2]) * z / k_ref[1, 1], z], axis=1)
+    world = (camera - ref.extrinsic[:3, 3].astype(np.float64)) @ ref.extrinsic[:3, :3].astype(np.float64)
+    in_view1 = world @ src.extrinsic[:3, :3].astype(np.float64).T + src.extrinsic[:3, 3].astype(np.float64)
+    x_view1 = k_src[0, 0] * in_view1[:, 0] / in_view1[:, 2] + k_src[0, 2]
+    np.testing.assert_allclose(x_view1, cols + stored[rows, cols] / 3, atol=1e-3)
+
+
+def test_the_scene_trains_as_an_mvsnet_scene_with_depth(art_scene):
+    from etmvs_cli.training.datasets.core import MVSTrainingDataset, SampleOptions
+    from etmvs_cli.training.datasets.mvsnet import MVSNetLayout
+
+    dataset = MVSTrainingDataset(MVSNetLayout(art_scene.parent), SampleOptions(num_views=2, height=320, width=448,
+                                                                               robust=False, colour_jitter=0.0))
+    assert len(dataset) == 2
+    sample = dataset[1]
+    assert float((sample["mask"][-1] > 0.5).float().mean()) > 0.9
 
 
 def test_the_scene_is_a_two_view_mvsnet_scene_around_its_depths(art_scene):

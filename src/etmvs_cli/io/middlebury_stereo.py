@@ -1,10 +1,11 @@
 """Middlebury 2005 rectified stereo pairs with ground-truth disparity, as MVSNet-layout scenes.
 
 A pair folder holds ``view1.png``, ``view5.png`` (third size, rectified: the cameras differ by a
-translation along x), ``disp1.png`` (8-bit disparity of view 1, 0 = unknown) and ``dmin.txt``
-(the disparity offset of the crop). The stored disparities and ``dmin`` are in full-size pixels
+translation along x), ``disp1.png`` and ``disp5.png`` (8-bit disparities of each view, 0 =
+unknown) and ``dmin.txt`` (the disparity offset of the crop). The stored disparities and ``dmin`` are in full-size pixels
 (Scharstein and Pal, CVPR 2007; Hirschmueller and Scharstein, CVPR 2007), so at third size a
-pixel of view 1 at ``x`` is seen in view 5 at ``x - value / 3``, and its depth is
+pixel of view 1 at ``x`` is seen in view 5 at ``x - value / 3`` (one of view 5 in view 1 at
+``x + value / 3``), and its depth is
 ``FOCAL_FULL * BASELINE_MM / (value + dmin)`` millimetres. Warping view 5 into view 1 with that
 disparity leaves the smallest photometric error (Art: 11.7 grey levels, against 45.0 with none
 and 13.6 / 14.6 one pixel either side), which is how the reading was checked.
@@ -12,8 +13,9 @@ and 13.6 / 14.6 one pixel either side), which is how the reading was checked.
 The scene: ``images/00000000.png`` (view 1) and ``00000001.png`` (view 5), their cams (focal
 ``FOCAL_FULL / 3``, principal point at the image centre, view 5's moved by ``dmin / 3`` so that
 the crop's offset holds, view 5 at ``+BASELINE_MM`` along x), a pair file, and
-``depth_gt/00000000.npy`` (float32 millimetres, 0 where unknown). Both cams carry the depth
-range of the known depths, widened by :data:`RANGE_MARGIN` either way.
+``depth_gt/00000000.npy`` and ``00000001.npy`` (float32 millimetres, 0 where unknown), so that
+``etmvs train`` reads it as it reads any MVSNet scene with depth. Both cams carry the depth range
+of the known depths of both views, widened by :data:`RANGE_MARGIN` either way.
 """
 
 from __future__ import annotations
@@ -37,24 +39,25 @@ RANGE_MARGIN = 1.1
 NUM_PLANES = 192
 
 
-def read_pair_folder(folder: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-    """``(view1, view5, disparity, dmin)``: the two (H, W, 3) uint8 BGR images, view 1's (H, W)
-    stored disparity (float32, 0 = unknown) and the offset; :class:`InputError` naming the file
-    at fault."""
-    images = []
-    for name in ("view1.png", "view5.png"):
-        image = cv2.imread(str(folder / name), cv2.IMREAD_COLOR)
+def read_pair_folder(folder: Path) -> tuple[list[np.ndarray], list[np.ndarray], float]:
+    """``(images, disparities, dmin)``: views 1 and 5 as (H, W, 3) uint8 BGR, their (H, W) stored
+    disparities (float32, 0 = unknown) and the offset; :class:`InputError` naming the file at
+    fault."""
+    images, disparities = [], []
+    for view in (1, 5):
+        image = cv2.imread(str(folder / f"view{view}.png"), cv2.IMREAD_COLOR)
         if image is None:
-            raise InputError("cannot read image (missing, truncated or not an image)", folder / name)
+            raise InputError("cannot read image (missing, truncated or not an image)", folder / f"view{view}.png")
+        disparity = cv2.imread(str(folder / f"disp{view}.png"), cv2.IMREAD_UNCHANGED)
+        if disparity is None or disparity.ndim != 2 or disparity.shape != image.shape[:2]:
+            raise InputError(f"expected an 8-bit disparity map of view{view}'s size", folder / f"disp{view}.png")
         images.append(image)
-    disparity = cv2.imread(str(folder / "disp1.png"), cv2.IMREAD_UNCHANGED)
-    if disparity is None or disparity.ndim != 2 or disparity.shape != images[0].shape[:2]:
-        raise InputError("expected an 8-bit disparity map of view1's size", folder / "disp1.png")
+        disparities.append(disparity.astype(np.float32))
     try:
         dmin = float((folder / "dmin.txt").read_text().split()[0])
     except (OSError, IndexError, ValueError):
         raise InputError("expected the disparity offset, one number", folder / "dmin.txt") from None
-    return images[0], images[1], disparity.astype(np.float32), dmin
+    return images, disparities, dmin
 
 
 def pair_depth(disparity: np.ndarray, dmin: float) -> np.ndarray:
@@ -68,16 +71,16 @@ def pair_depth(disparity: np.ndarray, dmin: float) -> np.ndarray:
 def write_pair_scene(folder: str | Path, out_dir: str | Path) -> Path:
     """The pair in ``folder`` as an MVSNet-layout scene with ``depth_gt/`` in ``out_dir``."""
     folder, out_dir = Path(folder), Path(out_dir)
-    view1, view5, disparity, dmin = read_pair_folder(folder)
-    depth = pair_depth(disparity, dmin)
-    known = depth[depth > 0]
+    images, disparities, dmin = read_pair_folder(folder)
+    depths = [pair_depth(disparity, dmin) for disparity in disparities]
+    known = np.concatenate([depth[depth > 0] for depth in depths])
     if known.size == 0:
-        raise InputError("the disparity map holds no known pixel", folder / "disp1.png")
+        raise InputError("the disparity maps hold no known pixel", folder / "disp1.png")
     near, far = np.percentile(known, [1, 99])
     depth_min, depth_max = float(near / RANGE_MARGIN), float(far * RANGE_MARGIN)
-    height, width = disparity.shape
+    height, width = disparities[0].shape
     focal = FOCAL_FULL / DISPARITY_SCALE
-    for view, image in enumerate((view1, view5)):
+    for view, image in enumerate(images):
         target = out_dir / "images" / f"{view:08d}.png"
         target.parent.mkdir(parents=True, exist_ok=True)
         with atomic_path(target) as tmp:
@@ -92,7 +95,8 @@ def write_pair_scene(folder: str | Path, out_dir: str | Path) -> Path:
                   CamFile(extrinsic, intrinsic, depth_min, interval, NUM_PLANES, depth_max))
     write_pair(out_dir / "pair.txt", [PairEntry(0, [1], [1.0]), PairEntry(1, [0], [1.0])])
     (out_dir / "depth_gt").mkdir(parents=True, exist_ok=True)
-    with atomic_path(out_dir / "depth_gt" / "00000000.npy") as tmp:
-        with open(tmp, "wb") as handle:
-            np.save(handle, depth)
+    for view, depth in enumerate(depths):
+        with atomic_path(out_dir / "depth_gt" / f"{view:08d}.npy") as tmp:
+            with open(tmp, "wb") as handle:
+                np.save(handle, depth)
     return out_dir
