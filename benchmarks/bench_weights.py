@@ -91,7 +91,7 @@ from etmvs_cli.device import resolve_device  # noqa: E402
 from etmvs_cli.evaluation.depth_metrics import depth_error_metrics  # noqa: E402
 from etmvs_cli.geometry.reprojection import reproject_through_sources, reprojection_errors, round_trip_cameras  # noqa: E402
 from etmvs_cli.model import ETMVSNet, load_checkpoint  # noqa: E402
-from etmvs_cli.model.checkpoint import detect_architecture, read_checkpoint_file, state_dict_of  # noqa: E402
+from etmvs_cli.model.checkpoint import checkpoint_architecture  # noqa: E402
 from etmvs_cli.model.networks import build_network  # noqa: E402
 from etmvs_cli.training.calibration import CalibrationTable, choose_threshold, predict_stages  # noqa: E402
 from etmvs_cli.training.datasets import MVSNetLayout, MVSTrainingDataset, SampleOptions  # noqa: E402
@@ -299,18 +299,13 @@ def hypotheses_of(checkpoint: Path, specs: list[str]) -> list[Hypotheses]:
     chosen: list[Hypotheses] = []
     for spec in specs or ["card"]:
         if spec == "card":
-            hypotheses = recommended_hypotheses(checkpoint, architecture_of(checkpoint))
+            hypotheses = recommended_hypotheses(checkpoint, checkpoint_architecture(checkpoint))
         else:
             ndepths, ratios = spec.split("/")
             hypotheses = Hypotheses(tuple(int(v) for v in ndepths.split(",")), tuple(float(v) for v in ratios.split(",")))
         if hypotheses not in chosen:
             chosen.append(hypotheses)
     return chosen
-
-
-def architecture_of(checkpoint: Path) -> str:
-    """The network a checkpoint holds (ET-MVSNet, CasMVSNet or CasMVSNet+ET)."""
-    return detect_architecture(state_dict_of(read_checkpoint_file(checkpoint), str(checkpoint)), str(checkpoint))
 
 
 def hypotheses_label(hypotheses: Hypotheses, with_ratios: bool) -> str:
@@ -338,7 +333,7 @@ def main() -> int:
         same_ndepths = len({h.ndepths for h in variants}) < len(variants)
         for hypotheses in variants:
             name = base if len(variants) == 1 else f"{base} {hypotheses_label(hypotheses, same_ndepths)}"
-            model = build_network(architecture_of(checkpoint), hypotheses.ndepths, hypotheses.depth_ratios)
+            model = build_network(checkpoint_architecture(checkpoint), hypotheses.ndepths, hypotheses.depth_ratios)
             model = load_checkpoint(checkpoint, model=model).to(device).eval()
             methods[name] = lambda s, model=model: network_depth(model, s, device)
             checkpoints[name], networks[name] = checkpoint, model

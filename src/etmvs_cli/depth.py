@@ -37,6 +37,7 @@ from etmvs_cli.scene import Scene, ViewSet
 from etmvs_cli.weights import default_weights
 from etmvs_cli.weights.record import (
     Hypotheses,
+    card_of,
     checkpoint_hypotheses,
     hypotheses_problem,
     read_card,
@@ -84,9 +85,9 @@ class DepthOptions:
             raise InputError(f"--interval-scale must be positive, got {self.interval_scale}")
         if self.arch not in ("auto", *ARCHITECTURES):
             raise InputError(f"--arch must be auto or one of {', '.join(ARCHITECTURES)}, got {self.arch!r}")
-        problem = hypotheses_problem(self.ndepths, self.depth_ratios,
-                                     architecture="etmvsnet" if self.arch == "auto" else self.arch)
-        if problem and self.arch != "auto":
+        problem = hypotheses_problem(self.ndepths, self.depth_ratios, architecture=self.arch) \
+            if self.arch != "auto" else None  # with auto, checked once the checkpoint tells the network
+        if problem:
             raise InputError(problem)
         if self.adapt_minutes < 0:
             raise InputError(f"--adapt must be a number of minutes, 0 or more, got {self.adapt_minutes}")
@@ -109,14 +110,15 @@ def resolve_weights(weights: Path | None) -> Path:
     return bundled
 
 
-def resolve_architecture(options: DepthOptions, weights: Path) -> str:
+def resolve_architecture(options: DepthOptions, weights: Path, content=None) -> str:
     """The network ``weights`` are run with: ``options.arch``, or for ``auto`` what the
-    checkpoint holds (:func:`etmvs_cli.model.checkpoint.detect_architecture`)."""
+    checkpoint holds (:func:`etmvs_cli.model.checkpoint.checkpoint_architecture`; ``content``:
+    the loaded checkpoint, when already read)."""
     if options.arch != "auto":
         return options.arch
-    from etmvs_cli.model.checkpoint import detect_architecture, read_checkpoint_file, state_dict_of
+    from etmvs_cli.model.checkpoint import checkpoint_architecture
 
-    return detect_architecture(state_dict_of(read_checkpoint_file(weights), str(weights)), str(weights))
+    return checkpoint_architecture(weights, content)
 
 
 def resolve_hypotheses(options: DepthOptions, weights: Path, card: dict | None = None,
@@ -138,10 +140,13 @@ def resolve_hypotheses(options: DepthOptions, weights: Path, card: dict | None =
 
 def resolve_record(options: DepthOptions, weights: Path) -> tuple[str, Hypotheses, dict]:
     """The architecture (:func:`resolve_architecture`) and hypotheses (:func:`resolve_hypotheses`)
-    a run uses, and the ``weights.json`` record of its maps, from one read of the card;
+    a run uses, and the ``weights.json`` record of its maps, from one read of the checkpoint;
     :class:`CheckpointError` when the card is malformed."""
-    architecture = resolve_architecture(options, weights)
-    card = read_card(weights)
+    from etmvs_cli.model.checkpoint import read_checkpoint_file
+
+    content = read_checkpoint_file(weights)
+    architecture = resolve_architecture(options, weights, content)
+    card = card_of(content)
     hypotheses = resolve_hypotheses(options, weights, card, architecture)
     return architecture, hypotheses, weights_record(weights, hypotheses, card, architecture)
 

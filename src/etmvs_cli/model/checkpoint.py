@@ -84,7 +84,6 @@ CASMVSNET_NAME_TABLE: tuple[tuple[str, str], ...] = (
 )
 
 
-
 def name_table(model: nn.Module) -> tuple[tuple[str, str], ...]:
     """The name table of ``model``'s architecture."""
     return CASMVSNET_NAME_TABLE if isinstance(model, CasMVSNet) else NAME_TABLE
@@ -107,6 +106,13 @@ def detect_architecture(state_dict: Mapping[str, Tensor], origin: str = "checkpo
         return "etmvsnet"
     raise CheckpointError(f"{origin}: the checkpoint is neither ET-MVSNet nor CasMVSNet (no cost regulariser "
                           f"tensors: {', '.join(names[:3])}{' ...' if len(names) > 3 else ''})")
+
+
+def checkpoint_architecture(path: str | os.PathLike, content: Any = None) -> str:
+    """The network the checkpoint file ``path`` holds (:func:`detect_architecture`); ``content``:
+    what :func:`read_checkpoint_file` gave for it, when already read."""
+    content = read_checkpoint_file(Path(path)) if content is None else content
+    return detect_architecture(state_dict_of(content, str(path)), str(path))
 
 
 def _lookup(name: str, direction: int, table: tuple[tuple[str, str], ...] = NAME_TABLE) -> tuple[int, str]:

@@ -31,7 +31,6 @@ def input_layout(architecture: str) -> InputLayout:
     return ETMVSNET_LAYOUT if architecture == "etmvsnet" else CASMVSNET_LAYOUT
 
 
-def epipolar_grid_downscale(architecture: str) -> int | None:
-    """Where the network's Epipolar Transformer works: at 1 / this of the input (the first
-    stage's grid), or ``None`` for a network without one."""
-    return {"etmvsnet": 8, "casmvsnet+et": 4}.get(architecture)
+def has_epipolar_transformer(architecture: str) -> bool:
+    """Whether the network runs the Epipolar Transformer (on its first stage's grid)."""
+    return architecture in ("etmvsnet", "casmvsnet+et")

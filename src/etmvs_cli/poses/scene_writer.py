@@ -14,9 +14,7 @@ from __future__ import annotations
 
 import functools
 import json
-import os
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -38,6 +36,7 @@ from etmvs_cli.masks import load_mask, write_mask
 from etmvs_cli.io.mvsnet import CamFile, PairEntry, write_cam, write_pair
 from etmvs_cli.poses.images import STORED_PIXELS
 from etmvs_cli.poses.model import SparseModel
+from etmvs_cli.run.local import ordered_map, worker_count
 
 NUM_PLANES = 192
 #: A view whose own points are fewer than this takes its depth range from every point in its frustum.
@@ -214,26 +213,26 @@ def write_scene(
             write_mask(out_dir / "masks" / f"{view:08d}.png", load_mask(mask_path, tuple(model.sizes[source_view])))
 
     views, view_ranges, records = {}, {}, []
-    with ThreadPoolExecutor(options.num_threads if options.num_threads > 0 else os.cpu_count() or 1) as pool:
-        for done, (old, _) in enumerate(zip(keep, pool.map(write_view, keep)), start=1):
-            view, source_view = new_id[old], usable[old]
-            d_min, d_max = ranges[source_view]
-            write_cam(
-                out_dir / "cams" / f"{view:08d}_cam.txt",
-                CamFile(model.extrinsics[source_view], model.intrinsics[source_view], d_min,
-                        (d_max - d_min) / NUM_PLANES, NUM_PLANES, d_max),
-            )
-            views[view] = model.names[source_view]
-            view_ranges[view] = (d_min, d_max)
-            records.append({
-                "id": view,
-                "name": model.names[source_view],
-                "points": int(len(model.observations[source_view])),
-                "depth_min": d_min,
-                "depth_max": d_max,
-            })
-            if on_view is not None:
-                on_view(done, len(keep))
+    for done, (old, _) in enumerate(zip(keep, ordered_map(write_view, keep, worker_count(options.num_threads))),
+                                    start=1):
+        view, source_view = new_id[old], usable[old]
+        d_min, d_max = ranges[source_view]
+        write_cam(
+            out_dir / "cams" / f"{view:08d}_cam.txt",
+            CamFile(model.extrinsics[source_view], model.intrinsics[source_view], d_min,
+                    (d_max - d_min) / NUM_PLANES, NUM_PLANES, d_max),
+        )
+        views[view] = model.names[source_view]
+        view_ranges[view] = (d_min, d_max)
+        records.append({
+            "id": view,
+            "name": model.names[source_view],
+            "points": int(len(model.observations[source_view])),
+            "depth_min": d_min,
+            "depth_max": d_max,
+        })
+        if on_view is not None:
+            on_view(done, len(keep))
     write_pair(out_dir / "pair.txt", final_pairs)
     write_text_atomic(
         out_dir / "views.json",

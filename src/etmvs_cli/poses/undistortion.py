@@ -15,9 +15,7 @@ COLMAP's undistorted image folder for ``etmvs sfm``.
 from __future__ import annotations
 
 import copy
-import os
 import shutil
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
@@ -25,6 +23,7 @@ import numpy as np
 
 from etmvs_cli.errors import InputError
 from etmvs_cli.io.atomic import atomic_path, write_failed
+from etmvs_cli.run.local import ordered_map, worker_count
 
 #: Camera models without lens distortion: COLMAP's undistorter copies their photos as they are.
 PINHOLE_MODELS = ("SIMPLE_PINHOLE", "PINHOLE")
@@ -68,6 +67,7 @@ class Undistorter:
     pinhole cameras. Remap tables are made on first use and kept, one per camera."""
 
     def __init__(self, reconstruction) -> None:
+        self._reconstruction = reconstruction
         self._cameras = {image.name: reconstruction.cameras[image.camera_id]
                          for image in reconstruction.images.values() if image.has_pose}
         self._pinholes: dict[int, object] = {}
@@ -79,7 +79,9 @@ class Undistorter:
 
     def pinhole(self, name: str):
         """The pinhole camera of photo ``name`` after undistortion (:func:`pinhole_camera`)."""
-        camera = self._cameras[name]
+        return self._pinhole_of(self._cameras[name])
+
+    def _pinhole_of(self, camera):
         if camera.camera_id not in self._pinholes:
             self._pinholes[camera.camera_id] = pinhole_camera(camera)
         return self._pinholes[camera.camera_id]
@@ -108,14 +110,15 @@ class Undistorter:
             return image
         return resample(image, self.table(name), nearest)
 
-    def reconstruction(self, reconstruction):
-        """A copy of ``reconstruction`` with the pinhole cameras and every image's 2D points moved
+    def pinhole_reconstruction(self):
+        """A copy of the reconstruction with the pinhole cameras and every image's 2D points moved
         to them (what COLMAP's undistorter writes as ``sparse/``); the 3D points are unchanged."""
         import pycolmap
 
+        reconstruction = self._reconstruction
         pinhole = pycolmap.Reconstruction(reconstruction)
         for camera_id, camera in reconstruction.cameras.items():
-            pinhole.cameras[camera_id] = pinhole_camera(camera)
+            pinhole.cameras[camera_id] = self._pinhole_of(camera)
         for image in pinhole.images.values():
             points = image.points2D
             if not len(points):
@@ -129,11 +132,11 @@ class Undistorter:
         return pinhole
 
 
-def write_undistorted_images(undistorter: Undistorter, image_dir: Path, out_dir: Path, num_threads: int = 2) -> None:
+def write_undistorted_images(undistorter: Undistorter, image_dir: Path, out_dir: Path, num_threads: int = -1) -> None:
     """Every registered photo of ``image_dir`` undistorted into ``out_dir`` under its own name
-    (JPEG at quality 95 for JPEG names, else the format of the name), on ``num_threads`` threads.
-    Raises :class:`InputError` naming a photo that does not decode or is not its camera's size."""
-    out_dir.mkdir(parents=True, exist_ok=True)
+    (JPEG at quality 95 for JPEG names, else the format of the name), on ``num_threads`` threads
+    (-1: one per core). Raises :class:`InputError` naming a photo that does not decode or is not
+    its camera's size."""
 
     def one(name: str) -> None:
         image = cv2.imread(str(image_dir / name), cv2.IMREAD_UNCHANGED | cv2.IMREAD_IGNORE_ORIENTATION)
@@ -144,14 +147,13 @@ def write_undistorted_images(undistorter: Undistorter, image_dir: Path, out_dir:
         except ValueError as exc:
             raise InputError(str(exc), image_dir / name) from None
         target = out_dir / name
-        target.parent.mkdir(parents=True, exist_ok=True)
         with atomic_path(target) as tmp:
             if not cv2.imwrite(str(tmp), undistorted, [cv2.IMWRITE_JPEG_QUALITY, 95]):
                 raise write_failed(target)
 
     undistorter.prepare()
-    with ThreadPoolExecutor(max(1, num_threads)) as pool:
-        list(pool.map(one, undistorter.names))
+    for _ in ordered_map(one, undistorter.names, worker_count(num_threads)):
+        pass
 
 
 def write_undistorted(reconstruction, image_dir: Path | None, out_dir: Path, num_threads: int = -1) -> Undistorter:
@@ -162,8 +164,7 @@ def write_undistorted(reconstruction, image_dir: Path | None, out_dir: Path, num
     if out_dir.exists():
         shutil.rmtree(out_dir)
     (out_dir / "sparse").mkdir(parents=True)
-    undistorter.reconstruction(reconstruction).write(out_dir / "sparse")
+    undistorter.pinhole_reconstruction().write(out_dir / "sparse")
     if image_dir is not None:
-        threads = num_threads if num_threads > 0 else os.cpu_count() or 1
-        write_undistorted_images(undistorter, image_dir, out_dir / "images", threads)
+        write_undistorted_images(undistorter, image_dir, out_dir / "images", num_threads)
     return undistorter

@@ -108,17 +108,15 @@ def predict_stages(model: torch.nn.Module, sample: dict, device: torch.device) -
     stage 1 first) of ``model`` on one training-loader sample (ET-MVSNet's four stages, with its
     epipolar labels). A CasMVSNet gets its three stages' projections made from the sample's
     full-resolution one (and computes its own epipolar labels)."""
-    from etmvs_cli.geometry.cameras import CASMVSNET_LAYOUT
+    from etmvs_cli.geometry.cameras import CASMVSNET_LAYOUT, stage_projections
     from etmvs_cli.model import CasMVSNet
 
     projections, labels = sample["proj_matrices"], [[r[None], s[None]] for r, s in sample["epipolar_labels"]]
     if isinstance(model, CasMVSNet):
-        full = projections[-1]
-        projections, labels = [], None
-        for scale in CASMVSNET_LAYOUT.stage_scales:
-            stage = full.clone()
-            stage[:, 1, :2, :] = full[:, 1, :2, :] * scale
-            projections.append(stage)
+        full = projections[-1].numpy()
+        projections = [torch.from_numpy(p) for p in
+                       stage_projections(full[:, 0], full[:, 1, :3, :3], CASMVSNET_LAYOUT.stage_scales)]
+        labels = None
     with torch.inference_mode():
         return model(sample["images"][None].to(device), [p[None].to(device) for p in projections],
                      sample["depth_min"].reshape(1).to(device), sample["depth_max"].reshape(1).to(device),

@@ -66,10 +66,9 @@ CASMVSNET_STAGE_WEIGHTS = (0.5, 1.0, 2.0)
 def stage_smooth_l1(depth: Tensor, depth_gt: Tensor, mask: Tensor) -> Tensor:
     """Smooth L1 of one stage's (B, h, w) depth against the ground truth over the valid pixels
     (mask > 0.5), a scalar; 0 (still attached to the graph) when none is valid."""
-    valid = mask > 0.5
-    if not bool(valid.any()):
-        return depth.sum() * 0.0
-    return F.smooth_l1_loss(depth.float()[valid], depth_gt.float()[valid], reduction="mean")
+    valid = (mask > 0.5).to(torch.float32)
+    error = F.smooth_l1_loss(depth.float(), depth_gt.float(), reduction="none")
+    return (error * valid).sum() / valid.sum().clamp(min=1.0)  # no host sync, as stage_cross_entropy
 
 
 def regression_loss(outputs: Sequence, depth_gts: Sequence[Tensor], masks: Sequence[Tensor],

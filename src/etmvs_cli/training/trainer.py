@@ -41,7 +41,7 @@ from etmvs_cli.errors import CheckpointError, InputError, TrainingError
 from etmvs_cli.io.atomic import write_text_atomic
 from etmvs_cli.model import load_checkpoint, save_checkpoint
 from etmvs_cli.model.checkpoint import architecture_name
-from etmvs_cli.model.networks import ARCHITECTURES, build_network, epipolar_grid_downscale, input_layout
+from etmvs_cli.model.networks import ARCHITECTURES, build_network, has_epipolar_transformer, input_layout
 from etmvs_cli.model.etmvsnet import AUTHORS_DEPTH_RATIOS, AUTHORS_NDEPTHS
 from etmvs_cli.training.datasets import MVSTrainingDataset, SampleOptions, open_layout
 from etmvs_cli.training.loss import training_loss
@@ -224,11 +224,9 @@ def _forward(model: torch.nn.Module, batch: dict) -> list:
 
 
 def _sample_options(config: TrainConfig, robust: bool) -> SampleOptions:
-    labels_at = epipolar_grid_downscale(config.arch)
     return SampleOptions(num_views=config.views, height=config.height, width=config.width, robust=robust,
                          colour_jitter=0.5 if robust else 0.0, seed=config.seed, crop=config.crop,
-                         layout=input_layout(config.arch), epipolar_labels=labels_at is not None,
-                         label_downscale=labels_at or 8)
+                         layout=input_layout(config.arch), epipolar_labels=has_epipolar_transformer(config.arch))
 
 
 def _dataset(config: TrainConfig, root: str, list_file: str | None, robust: bool) -> MVSTrainingDataset:

@@ -139,7 +139,11 @@ def read_card(checkpoint: str | Path) -> dict:
     naming the file when it is not a checkpoint."""
     from etmvs_cli.model.checkpoint import read_checkpoint_file
 
-    content = read_checkpoint_file(Path(checkpoint))
+    return card_of(read_checkpoint_file(Path(checkpoint)))
+
+
+def card_of(content) -> dict:
+    """The ``"etmvs"`` card of what ``torch.load`` gave for a checkpoint (empty when it has none)."""
     card = content.get("etmvs") if isinstance(content, dict) else None
     return card if isinstance(card, dict) else {}
 

@@ -103,8 +103,7 @@ class SampleOptions:
     pair line and a random scene scale in ``scale_range`` (else the first sources, scale 1).
     ``colour_jitter``: brightness and contrast factors drawn in ``[1 - j, 1 + j]`` per view,
     applied in random order. ``layout``: the network's stages (projections and depth targets
-    per stage, ET-MVSNet's four by default); ``epipolar_labels`` at 1 / ``label_downscale`` of
-    the input (the first stage's grid).
+    per stage, ET-MVSNet's four by default); ``epipolar_labels`` on the first stage's grid.
     """
 
     num_views: int = 5
@@ -117,7 +116,6 @@ class SampleOptions:
     seed: int = 0
     crop: str = "scaled"
     layout: InputLayout = ETMVSNET_LAYOUT
-    label_downscale: int = 8
 
     def __post_init__(self) -> None:
         if self.crop not in CROP_MODES:
@@ -231,8 +229,8 @@ class MVSTrainingDataset(Dataset):
     An item is a dict: ``images`` (V, 3, H, W) float32; ``proj_matrices`` list of one (V, 2, 4, 4)
     per stage; ``depth_min``, ``depth_max`` () float32; ``depth``, ``mask`` lists of one (H_s, W_s)
     float32 per stage, stage 1 first; ``epipolar_labels`` (with ``options.epipolar_labels``) a
-    list of V-1 ``[ref, src]`` (H/8, W/8) int64 (H/``label_downscale``); ``scene`` str,
-    ``view_ids`` (V,) int64.
+    list of V-1 ``[ref, src]`` int64 maps of the first stage's grid (H/8, W/8 for ET-MVSNet);
+    ``scene`` str, ``view_ids`` (V,) int64.
     """
 
     def __init__(self, layout: Layout, options: SampleOptions, specs: list[SampleSpec] | None = None):
@@ -298,8 +296,8 @@ class MVSTrainingDataset(Dataset):
             "view_ids": torch.tensor(view_ids, dtype=torch.int64),
         }
         if options.epipolar_labels:
-            sample["epipolar_labels"] = epipolar_labels(projections[0], size[0] // options.label_downscale,
-                                                        size[1] // options.label_downscale)
+            first = options.layout.stage_scales[0]
+            sample["epipolar_labels"] = epipolar_labels(projections[0], int(size[0] * first), int(size[1] * first))
         return sample
 
 
