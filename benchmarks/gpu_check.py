@@ -9,6 +9,9 @@
 3. A few mixed-precision (``--amp``) training steps on a small synthetic set: finite losses.
 4. Fusion of the fusion fixture on CUDA against the CPU cloud: point counts and the share of
    points within 1e-5 of the other cloud (>= 99.9 %).
+5. Every other installed backend on the device (ONNX Runtime with its CUDA execution provider,
+   TensorRT's first where installed): check 1's maps against PyTorch's on the CPU, and its
+   forward time at 1152 x 832 (OpenVINO runs on the CPU only: not checked on CUDA).
 
     python benchmarks/gpu_check.py            # exit 0 when every check passes
     python benchmarks/gpu_check.py --quick    # checks 1, 3 and 4 only
@@ -50,37 +53,70 @@ def _etmvs(*args: object) -> float:
     return time.perf_counter() - started
 
 
-def check_depth_maps(tmp: Path, device: str) -> list[Row]:
+def check_depth_maps(tmp: Path, device: str, backend: str = "torch") -> list[Row]:
     import numpy as np
 
     from etmvs_cli.io.mvsnet import read_pfm
 
     maps = {}
-    for name in ("cpu", device):
-        out = tmp / f"depth_{name}"
-        _etmvs("depth", FIXTURES / "scene_dino", "--out", out, "--weights", CHECKPOINT, "--views", "0",
-               "--num-views", "5", "--max-width", "576", "--max-height", "448", "--device", name, "--overwrite")
+    for name, runner in (("cpu", "torch"), (device, backend)):
+        out = tmp / f"depth_{name}_{runner}"
+        if not out.is_dir():
+            _etmvs("depth", FIXTURES / "scene_dino", "--out", out, "--weights", CHECKPOINT, "--views", "0",
+                   "--num-views", "5", "--max-width", "576", "--max-height", "448", "--device", name,
+                   "--backend", runner, "--overwrite")
         maps[name] = (read_pfm(out / "depth_est" / "00000000.pfm"), read_pfm(out / "confidence" / "00000000.pfm"))
     (cpu_depth, cpu_conf), (gpu_depth, gpu_conf) = maps["cpu"], maps[device]
     depth_share = float(np.mean(np.abs(gpu_depth - cpu_depth) <= 1e-4 * np.abs(cpu_depth)))
     conf_share = float(np.mean(np.abs(gpu_conf - cpu_conf) <= 1e-3))
-    return [Row(f"depth: {device} vs CPU depth within 1e-4 rel", f"{depth_share * 100:.3f} %", depth_share >= 0.995),
-            Row(f"depth: {device} vs CPU confidence within 1e-3", f"{conf_share * 100:.3f} %", conf_share >= 0.995)]
+    label = f"{device} {backend}"
+    return [Row(f"depth: {label} vs CPU torch depth within 1e-4 rel", f"{depth_share * 100:.3f} %", depth_share >= 0.995),
+            Row(f"depth: {label} vs CPU torch confidence within 1e-3", f"{conf_share * 100:.3f} %", conf_share >= 0.995)]
 
 
-def time_depth(tmp: Path, device_name: str) -> list[Row]:
+def check_backends(tmp: Path, device: str) -> list[Row]:
+    """Check 5: the ONNX backends that can run on ``device``, maps and forward time."""
+    import os
+
+    from etmvs_cli.backends.runtimes import is_installed
+
+    os.environ["ETMVS_CACHE"] = str(tmp / "cache")  # the graph is exported once, here
+    rows = []
+    for backend in ("onnxruntime", "openvino"):
+        if not is_installed(backend):
+            rows.append(Row(f"backend {backend}", "not installed", None))
+            continue
+        if backend == "openvino" and device != "cpu":
+            rows.append(Row("backend openvino", "runs on the CPU only; not checked on CUDA", None))
+            continue
+        if backend == "onnxruntime" and device != "cpu":
+            import onnxruntime
+
+            if "CUDAExecutionProvider" not in onnxruntime.get_available_providers():
+                rows.append(Row("backend onnxruntime", "no CUDA execution provider (pip install onnxruntime-gpu)", None))
+                continue
+        rows += check_depth_maps(tmp, device, backend)
+        rows += time_depth(tmp, device, backend)[:1]
+    return rows
+
+
+def time_depth(tmp: Path, device_name: str, backend: str = "torch") -> list[Row]:
     import torch
 
     sys.path.insert(0, str(REPO / "benchmarks"))
     from bench_depth_command import make_upsampled_scene
 
-    from etmvs_cli.depth import NUM_PLANES, DepthOptions, load_model, predict
+    from etmvs_cli.depth import NUM_PLANES, DepthOptions, load_model, predict, resolve_graph
     from etmvs_cli.scene import Scene
+    from etmvs_cli.weights.record import Hypotheses
 
     scene = tmp / "scenes" / "dino2x"
-    make_upsampled_scene(scene)
+    if not scene.is_dir():
+        make_upsampled_scene(scene)
     device = torch.device(device_name)
-    model = load_model(DepthOptions(weights=CHECKPOINT, device=device_name), device)
+    options = resolve_graph(DepthOptions(weights=CHECKPOINT, device=device_name, backend=backend), CHECKPOINT,
+                            "etmvsnet", Hypotheses())
+    model = load_model(options, device)
     views = Scene(scene).load_views(0, 5, 1152, 864, NUM_PLANES, 1.06)
     predict(model, views, device)  # warm-up: kernels chosen, memory pool filled
     cuda = device.type == "cuda"
@@ -97,6 +133,9 @@ def time_depth(tmp: Path, device_name: str) -> list[Row]:
     whole = _etmvs("depth", scene, "--out", tmp / "depth_2x", "--weights", CHECKPOINT, "--views", "0",
                    "--num-views", "5", "--device", device_name)
     median = statistics.median(seconds)
+    if backend != "torch":
+        return [Row(f"depth: {backend} forward at {width} x {height}, 5 views (median of 5)",
+                    f"{median:.3f} s ({', '.join(f'{s:.3f}' for s in seconds)})", None)]
     return [Row(f"depth: forward at {width} x {height}, 5 views (median of 5)", f"{median:.3f} s "
                 f"({', '.join(f'{s:.3f}' for s in seconds)}); goal <= 0.15 s, paper 0.46 s", median <= 0.46),
             Row("depth: peak GPU memory of that forward", f"{peak_mb:,.0f} MB (paper 2,769 MB)", None),
@@ -162,7 +201,7 @@ def main() -> int:
     rows: list[Row] = []
     steps = [check_depth_maps] + ([] if args.quick else [time_depth]) + [check_amp_training]
     with tempfile.TemporaryDirectory(prefix="gpu_check_") as tmp:
-        for step in steps + [check_fusion]:
+        for step in steps + [check_fusion, check_backends]:
             try:
                 rows += step(Path(tmp), args.device)
             except Exception as exc:  # noqa: BLE001 (one failing check must not hide the others' figures)

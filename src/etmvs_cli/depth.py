@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from etmvs_cli.backends.runtimes import BACKENDS, GRAPH_BACKENDS, GraphRuntime, resolve_backend
 from etmvs_cli.device import resolve_device
 from etmvs_cli.diagnostics import diagnose_view, flat_share
 from etmvs_cli.errors import InputError
@@ -73,6 +74,10 @@ class DepthOptions:
     masks_partial: bool = False
     #: the network: ``auto`` (what the checkpoint holds), or one of ``ARCHITECTURES``
     arch: str = "auto"
+    #: what runs it: ``torch``, ``onnxruntime``, ``openvino``, or ``auto`` (:func:`resolve_backend`)
+    backend: str = "torch"
+    #: the exported graph the ONNX backends run (set by :func:`resolve_graph`)
+    graph: Path | None = None
     cluster: ClusterOptions = field(default_factory=ClusterOptions)
 
     def validate(self) -> None:
@@ -93,6 +98,8 @@ class DepthOptions:
             raise InputError(f"--adapt must be a number of minutes, 0 or more, got {self.adapt_minutes}")
         if self.confidence not in CONFIDENCES:
             raise InputError(f"--confidence must be one of {', '.join(CONFIDENCES)}, got {self.confidence!r}")
+        if self.backend not in ("auto", *BACKENDS):
+            raise InputError(f"--backend must be auto or one of {', '.join(BACKENDS)}, got {self.backend!r}")
 
 
 def resolve_weights(weights: Path | None) -> Path:
@@ -138,17 +145,63 @@ def resolve_hypotheses(options: DepthOptions, weights: Path, card: dict | None =
                       tuple(options.depth_ratios or recommended.depth_ratios))
 
 
+def is_graph_file(weights: Path) -> bool:
+    """Whether ``--weights`` names an exported ONNX graph rather than a checkpoint."""
+    return Path(weights).suffix.lower() == ".onnx"
+
+
 def resolve_record(options: DepthOptions, weights: Path) -> tuple[str, Hypotheses, dict]:
     """The architecture (:func:`resolve_architecture`) and hypotheses (:func:`resolve_hypotheses`)
-    a run uses, and the ``weights.json`` record of its maps, from one read of the checkpoint;
-    :class:`CheckpointError` when the card is malformed."""
+    a run uses, and the ``weights.json`` record of its maps, from one read of the checkpoint
+    (or of an exported graph's metadata); :class:`CheckpointError` when the card is malformed."""
     from etmvs_cli.model.checkpoint import read_checkpoint_file
+
+    if is_graph_file(weights):
+        return _graph_record(options, weights)
 
     content = read_checkpoint_file(weights)
     architecture = resolve_architecture(options, weights, content)
     card = card_of(content)
     hypotheses = resolve_hypotheses(options, weights, card, architecture)
     return architecture, hypotheses, weights_record(weights, hypotheses, card, architecture)
+
+
+def _graph_record(options: DepthOptions, weights: Path) -> tuple[str, Hypotheses, dict]:
+    """:func:`resolve_record` of an exported graph: ET-MVSNet with the hypotheses fixed in it."""
+    from etmvs_cli.backends.onnx_export import read_graph_info
+
+    info = read_graph_info(weights)
+    if options.arch not in ("auto", "etmvsnet"):
+        raise InputError(f"an exported graph is ET-MVSNet's, not {options.arch}'s (leave --arch at auto)", weights)
+    for given, fixed, name in ((options.ndepths, info.hypotheses.ndepths, "--ndepths"),
+                               (options.depth_ratios, info.hypotheses.depth_ratios, "--depth-ratios")):
+        if given is not None and tuple(given) != tuple(fixed):
+            raise InputError(f"{name} {','.join(f'{v:g}' for v in given)} differs from the graph's "
+                             f"{','.join(f'{v:g}' for v in fixed)}, fixed when it was exported "
+                             "(export again with etmvs export --ndepths/--depth-ratios)", weights)
+    return "etmvsnet", info.hypotheses, weights_record(weights, info.hypotheses, info.card, "etmvsnet")
+
+
+def resolve_graph(options: DepthOptions, weights: Path, architecture: str, hypotheses: Hypotheses,
+                  on_export: Callable[[], None] | None = None) -> DepthOptions:
+    """``options`` with the backend resolved (:func:`resolve_backend` for the device) and, for
+    an ONNX backend, the graph it runs: ``weights`` itself when it is one, else the checkpoint's
+    graph exported once into the cache (:func:`etmvs_cli.backends.onnx_export.cached_graph`)."""
+    device_type = "cpu" if options.device == "auto" and not torch.cuda.is_available() \
+        else resolve_device(options.device).type
+    backend = resolve_backend(options.backend, device_type, graph_only=is_graph_file(weights))
+    if backend not in GRAPH_BACKENDS:
+        if is_graph_file(weights):
+            raise InputError("an ONNX graph runs with --backend onnxruntime or openvino, not torch", weights)
+        return replace(options, backend=backend, graph=None)
+    if architecture != "etmvsnet":
+        raise InputError(f"--backend {backend} runs ET-MVSNet weights only; these are {architecture}'s "
+                         "(use --backend torch)", weights)
+    if is_graph_file(weights):
+        return replace(options, backend=backend, graph=Path(weights))
+    from etmvs_cli.backends.onnx_export import cached_graph
+
+    return replace(options, backend=backend, graph=cached_graph(weights, hypotheses, on_export))
 
 
 def output_paths(out_dir: Path, view: int) -> dict[str, Path]:
@@ -218,10 +271,18 @@ def view_is_done(out_dir: Path, view: int) -> bool:
     return all(p.is_file() for p in output_paths(out_dir, view).values())
 
 
-def load_model(options: DepthOptions, device: torch.device) -> torch.nn.Module:
+def load_model(options: DepthOptions, device: torch.device) -> torch.nn.Module | GraphRuntime:
     """The network (:func:`resolve_architecture`) with the chosen weights and hypotheses
-    (:func:`resolve_hypotheses`) on ``device``, prepared for inference (batch norm folded)."""
+    (:func:`resolve_hypotheses`) on ``device``, prepared for inference (batch norm folded); for
+    an ONNX backend, ``options.graph`` opened by it (:func:`resolve_graph` sets both)."""
     from etmvs_cli.model import load_checkpoint
+
+    if options.backend in GRAPH_BACKENDS:
+        from etmvs_cli.backends.runtimes import open_graph
+
+        if options.graph is None:
+            raise InputError(f"--backend {options.backend} needs the graph resolved first (resolve_graph)")
+        return open_graph(options.backend, options.graph, device.type)
     from etmvs_cli.model.inference import prepare_for_inference
 
     weights = resolve_weights(options.weights)
@@ -233,17 +294,23 @@ def load_model(options: DepthOptions, device: torch.device) -> torch.nn.Module:
 
 
 def predict(
-    model: torch.nn.Module, views: ViewSet, device: torch.device, confidence: str = "final"
+    model: torch.nn.Module | GraphRuntime, views: ViewSet, device: torch.device, confidence: str = "final"
 ) -> tuple[np.ndarray, np.ndarray]:
     """Final-stage ``(depth, confidence)``, both (H, W) float32, for one view set; ``confidence``
     "product" multiplies the stages' confidences (each at the input resolution)."""
     return predict_with_flatness(model, views, device, confidence)[:2]
 
 
-def predict_with_flatness(model: torch.nn.Module, views: ViewSet, device: torch.device,
+def predict_with_flatness(model: torch.nn.Module | GraphRuntime, views: ViewSet, device: torch.device,
                           confidence: str = "final") -> tuple[np.ndarray, np.ndarray, float]:
     """:func:`predict`, and the share of pixels whose first-stage probability volume is nearly flat
-    (:func:`etmvs_cli.diagnostics.flat_share`)."""
+    (:func:`etmvs_cli.diagnostics.flat_share`). ``model``: a network, or a graph in a runtime."""
+    if isinstance(model, GraphRuntime):
+        from etmvs_cli.model.graph import graph_inputs
+
+        out = model.run(graph_inputs(views.images, views.proj_matrices, views.depth_min, views.depth_max))
+        kept = out.confidence.prod(0) if confidence == "product" else out.confidence[-1]
+        return out.depth, np.ascontiguousarray(kept), flat_share(torch.from_numpy(out.probability1))
     images = torch.from_numpy(views.images).unsqueeze(0).to(device)
     projections = [torch.from_numpy(p).unsqueeze(0).to(device) for p in views.proj_matrices]
     depth_min = torch.tensor([views.depth_min], dtype=torch.float32, device=device)
@@ -285,6 +352,7 @@ def run_depth(
     options: DepthOptions,
     on_view: Callable[[int, bool], None] | None = None,
     on_start: Callable[[int], None] | None = None,
+    on_export: Callable[[], None] | None = None,
 ) -> list[int]:
     """:func:`_run_depth_locked` holding the lock of ``out_dir``: a second run on the same folder
     stops at once with a message naming the first (:func:`etmvs_cli.io.lock.folder_lock`). The
@@ -292,7 +360,7 @@ def run_depth(
     this run (its views redone by another) once every view is written."""
     with folder_lock(out_dir, "etmvs depth"):
         remove_temporaries(out_dir)
-        written = _run_depth_locked(scene_dir, out_dir, options, on_view, on_start)
+        written = _run_depth_locked(scene_dir, out_dir, options, on_view, on_start, on_export)
         remove_temporaries(out_dir)
         return written
 
@@ -303,12 +371,14 @@ def _run_depth_locked(
     options: DepthOptions,
     on_view: Callable[[int, bool], None] | None = None,
     on_start: Callable[[int], None] | None = None,
+    on_export: Callable[[], None] | None = None,
 ) -> list[int]:
     """Estimate depth for the chosen views of an MVSNet-layout scene.
 
     Views whose five outputs already exist are skipped unless ``options.overwrite``.
     ``on_start(total)`` is called once with the number of views, ``on_view(view, skipped)``
-    after each. Returns the ids of the views written in this call.
+    after each, ``on_export()`` before the checkpoint is exported for an ONNX backend.
+    Returns the ids of the views written in this call.
     """
     options.validate()
     scene = Scene(scene_dir)
@@ -320,6 +390,8 @@ def _run_depth_locked(
     masks = scene_masks(scene, options.masks, options.masks_partial)
     todo = [v for v in views if options.overwrite or not view_is_done(out_dir, v)]
     if todo and options.adapt_minutes > 0:
+        if is_graph_file(resolve_weights(options.weights)):
+            raise InputError("--adapt fine-tunes a checkpoint, not an exported graph", options.weights)
         if resolve_architecture(options, resolve_weights(options.weights)) != "etmvsnet":
             raise InputError("--adapt fine-tunes ET-MVSNet weights only; leave it out for CasMVSNet")
         from etmvs_cli.training.adapt import adapt_to_scene
@@ -332,6 +404,7 @@ def _run_depth_locked(
         # a malformed card or a checkpoint of the wrong network fails before any output
         architecture, hypotheses, record = resolve_record(options, weights)
         options = replace(options, arch=architecture, ndepths=hypotheses.ndepths, depth_ratios=hypotheses.depth_ratios)
+        options = resolve_graph(options, weights, architecture, hypotheses, on_export)
     out_dir.mkdir(parents=True, exist_ok=True)
     with atomic_path(out_dir / "pair.txt") as tmp:
         shutil.copyfile(scene.root / "pair.txt", tmp)

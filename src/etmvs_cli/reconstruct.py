@@ -64,6 +64,9 @@ class DepthStageOptions:
     depth_ratios: tuple[float, ...] | None = None
     #: the network: auto (what the checkpoint holds), etmvsnet, casmvsnet or casmvsnet+et
     arch: str = "auto"
+    #: what runs the network: torch, onnxruntime, openvino or auto (maps equal within rounding,
+    #: so not a setting that makes a finished depth stage stale)
+    backend: str = "torch"
     cluster: ClusterOptions = field(default_factory=ClusterOptions)
 
     def settings(self) -> dict:
@@ -388,7 +391,7 @@ def _run_depth(run: _Run) -> dict:
     options = DepthOptions(weights=opts.weights, num_views=opts.num_views, max_width=opts.max_width,
                            max_height=opts.max_height, device=opts.device, overwrite=run.overwrite_depth,
                            adapt_minutes=opts.adapt_minutes, ndepths=opts.ndepths, depth_ratios=opts.depth_ratios,
-                           arch=opts.arch, cluster=opts.cluster)
+                           arch=opts.arch, backend=opts.backend, cluster=opts.cluster)
     state = {"done": 0, "total": None}
 
     def on_start(total: int) -> None:
@@ -399,7 +402,12 @@ def _run_depth(run: _Run) -> dict:
         state["done"] += 1
         run.progress.update("depth", done=state["done"], total=state["total"])
 
-    written = run_depth(run.ws.scene_dir, run.ws.depth_dir, options, on_view=on_view, on_start=on_start)
+    def on_export() -> None:
+        run.progress.note(f"depth: exporting the weights to ONNX for --backend {opts.backend} "
+                          "(once per checkpoint and hypotheses; kept in the cache)")
+
+    written = run_depth(run.ws.scene_dir, run.ws.depth_dir, options, on_view=on_view, on_start=on_start,
+                        on_export=on_export)
     write_contact_sheet(run.ws.depth_dir / "preview", run.ws.contact_sheet_path)
     flat = flat_views(run.ws.depth_dir)
     if flat:
@@ -702,7 +710,7 @@ def _validate_before_running(run: _Run, stages: list[str], from_stage: str | Non
 
         depth = run.options.depth
         options = DepthOptions(weights=depth.weights, ndepths=depth.ndepths, depth_ratios=depth.depth_ratios,
-                               arch=depth.arch)
+                               arch=depth.arch, backend=depth.backend)
         options.validate()
         resolve_record(options, resolve_weights(depth.weights))  # a malformed card fails here, not after poses
     if "fusion" in stages:

@@ -7,7 +7,7 @@ import os
 import sys
 import threading
 
-from etmvs_cli.cli import depth, evaluate, fuse, import_poses, reconstruct, sfm, synth, train  # noqa: F401  (registration)
+from etmvs_cli.cli import depth, evaluate, export, fuse, import_poses, reconstruct, sfm, synth, train  # noqa: F401  (registration)
 from etmvs_cli.cli.app import app
 
 

@@ -128,6 +128,12 @@ def parse_per_stage(given: str | None, parse, option: str) -> tuple | None:
 
 
 #: ``etmvs depth`` and ``etmvs reconstruct``: the network and its depth hypotheses, by default the weights' card's.
+BACKEND_OPT = typer.Option(
+    "torch", "--backend",
+    help="What runs the network: torch; onnxruntime or openvino (ET-MVSNet only: the weights exported to ONNX "
+         "once, kept in ~/.cache/etmvs/graphs or $ETMVS_CACHE; the maps equal torch's within rounding; "
+         "pip install 'etmvs[onnx]' / 'etmvs[openvino]'); auto: the fastest installed for the device (OpenVINO on "
+         "the CPU, else torch). --weights may also name a graph made by etmvs export.")
 ARCH_OPT = typer.Option(
     "auto", "--arch",
     help="The network the weights are for: auto (what the checkpoint holds), etmvsnet, casmvsnet (CasMVSNet, "

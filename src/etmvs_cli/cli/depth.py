@@ -10,6 +10,7 @@ from etmvs_cli.cli.app import app
 from etmvs_cli.cli.cluster import CLUSTER_OPT, RAY_ACTORS_OPT, RAY_ADDRESS_OPT, RAY_CPUS_OPT, cluster_options
 from etmvs_cli.cli.common import (
     ARCH_OPT,
+    BACKEND_OPT,
     DEPTH_RATIOS_OPT,
     NDEPTHS_OPT,
     console,
@@ -27,7 +28,7 @@ from etmvs_cli.cli.common import (
 def depth(
     scene: Path = typer.Argument(..., help="Scene folder in the MVSNet layout: images/, cams/, pair.txt."),
     out: Path = typer.Option(..., "--out", "-o", help="Output folder (depth_est/, confidence/, cams/, images/, preview/, pair.txt)."),
-    weights: Path = typer.Option(None, "--weights", "-w", help="ET-MVSNet or CasMVSNet checkpoint (the authors' format or ours; --arch). Default: the bundled weights."),
+    weights: Path = typer.Option(None, "--weights", "-w", help="ET-MVSNet or CasMVSNet checkpoint (the authors' format or ours; --arch), or an ET-MVSNet graph made by etmvs export (.onnx, run by --backend onnxruntime or openvino). Default: the bundled weights."),
     num_views: int = typer.Option(5, "--num-views", "-n", help="Views per estimate: the reference plus the first N-1 sources of pair.txt (5 for DTU, 11 for Tanks and Temples)."),
     max_width: int = typer.Option(1152, "--max-width", help="Largest network input width; images are scaled down to fit, then cut to a multiple of 64 (32 for CasMVSNet)."),
     max_height: int = typer.Option(864, "--max-height", help="Largest network input height (see --max-width)."),
@@ -35,6 +36,7 @@ def depth(
     device: str = typer.Option("auto", "--device", help="auto (CUDA when available), cpu or cuda."),
     interval_scale: float = typer.Option(1.06, "--interval-scale", help="Factor on the cam file's depth interval (the DTU preset uses 1.06)."),
     arch: str = ARCH_OPT,
+    backend: str = BACKEND_OPT,
     ndepths: str = NDEPTHS_OPT,
     depth_ratios: str = DEPTH_RATIOS_OPT,
     confidence: str = typer.Option("final", "--confidence", help="final: the last stage's probability (DTU); product: the product of every stage's (the authors' Tanks and Temples scripts, Lighthouse excepted)."),
@@ -67,6 +69,7 @@ def depth(
         masks=masks,
         masks_partial=masks_partial,
         arch=arch,
+        backend=backend,
         cluster=cluster_options(cluster, ray_address, ray_actors, ray_cpus),
     )
     if options.views == []:
@@ -85,7 +88,11 @@ def depth(
                 skipped.append(view)
             progress.advance(task)
 
-        written = run_depth(scene, out, options, on_view=on_view, on_start=on_start)
+        def on_export() -> None:
+            progress.console.print(f"exporting the weights to ONNX for --backend {backend} "
+                                   "(once per checkpoint and hypotheses; kept in the cache)")
+
+        written = run_depth(scene, out, options, on_view=on_view, on_start=on_start, on_export=on_export)
     note = f" ({len(skipped)} already done, skipped; --overwrite recomputes them)" if skipped else ""
     console.print(f"[green]depth[/]: {len(written)} view(s) written to {out}{note}")
     flat = flat_views(out, options.views)

@@ -10,6 +10,7 @@ from etmvs_cli.cli.app import app
 from etmvs_cli.cli.cluster import CLUSTER_OPT, RAY_ACTORS_OPT, RAY_ADDRESS_OPT, RAY_CPUS_OPT, cluster_options
 from etmvs_cli.cli.common import (
     ARCH_OPT,
+    BACKEND_OPT,
     DEPTH_RATIOS_OPT,
     MESH_FAR_OPT,
     MESH_MIN_PIECE_OPT,
@@ -181,6 +182,7 @@ def reconstruct(
     max_height: int = typer.Option(864, "--max-height", help="Largest network input height for the depth stage."),
     num_views: int = typer.Option(5, "--num-views", "-n", help="Views per depth estimate: the reference and its best N-1 sources."),
     arch: str = ARCH_OPT,
+    backend: str = BACKEND_OPT,
     ndepths: str = NDEPTHS_OPT,
     depth_ratios: str = DEPTH_RATIOS_OPT,
     conf: float = typer.Option(None, "--conf", help="Fusion confidence threshold (default: the one the weights' card recommends, from their calibration; 0.55, the DTU preset, for weights without one)."),
@@ -244,7 +246,7 @@ def reconstruct(
                                 max_height=max_height, adapt_minutes=adapt,
                                 ndepths=parse_per_stage(ndepths, parse_int_list, "--ndepths"),
                                 depth_ratios=parse_per_stage(depth_ratios, parse_float_list, "--depth-ratios"),
-                                arch=arch, cluster=on_cluster),
+                                arch=arch, backend=backend, cluster=on_cluster),
         fusion=FusionStageOptions(conf=conf, device=device, cluster=on_cluster),
         mesh=MeshStageOptions(enabled=mesh, depth=mesh_depth, far_spacings=mesh_far, min_piece_share=mesh_min_piece),
         model=ModelStageOptions(enabled=texture, faces=faces, texture_size=texture_size, texture_views=texture_views),

@@ -51,12 +51,8 @@ def sampling_grid(rot_pixels: Tensor, trans: Tensor, hypotheses: Tensor, src_hei
     points = rot_pixels.unsqueeze(2) * hypotheses.reshape(batch, 1, num_depths, -1)
     points += trans.reshape(batch, 3, 1, 1)  # (B, 3, D, H*W)
     z = points[:, 2:3]
-    z.masked_fill_(z == 0, 1e-9)
-    xy = points[:, :2] / z
-    grid = xy.new_empty((batch, num_depths, height * width, 2))
-    torch.div(xy[:, 0], (src_width - 1) / 2, out=grid[..., 0])
-    torch.div(xy[:, 1], (src_height - 1) / 2, out=grid[..., 1])
-    grid -= 1
+    xy = points[:, :2] / torch.where(z == 0, 1e-9, z)
+    grid = torch.stack((xy[:, 0] / ((src_width - 1) / 2), xy[:, 1] / ((src_height - 1) / 2)), dim=3) - 1
     return grid.reshape(batch, num_depths * height, width, 2)
 
 
@@ -73,7 +69,7 @@ def group_correlation(ref_features: Tensor, warped: Tensor, groups: int) -> Tens
     The reference volume is broadcast over the hypotheses, never repeated.
 
     Args:
-        ref_features: (B, C, H, W).
+        ref_features: (B, C, H, W), or (1, C, H, W) for the same reference in every item.
         warped: (B, C, D, H, W).
 
     Returns:
@@ -81,7 +77,7 @@ def group_correlation(ref_features: Tensor, warped: Tensor, groups: int) -> Tens
     """
     batch, channels, num_depths, height, width = warped.shape
     per_group = channels // groups
-    ref = ref_features.reshape(batch, groups, per_group, 1, height, width)
+    ref = ref_features.reshape(ref_features.shape[0], groups, per_group, 1, height, width)
     warped = warped.reshape(batch, groups, per_group, num_depths, height, width)
     if torch.is_grad_enabled():
         return (warped * ref).mean(2)

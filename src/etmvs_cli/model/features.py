@@ -73,6 +73,24 @@ def _padded_bias_response(taps: Tensor, height: int, width: int) -> Tensor:
     return torch.einsum("oyx,yi,xj->oij", taps, inside_rows, inside_columns)
 
 
+def _sum_of_shifted_taps(taps: Tensor, channels: int, dim: int) -> Tensor:
+    """``centre + before shifted forward + after shifted back`` along ``dim`` (2: rows, 3: columns).
+
+    ``taps`` (B, 3 * channels, h, w) holds the three taps' responses, tap 0 first; tap 0 at
+    pixel i - 1 and tap 2 at pixel i + 1 add to tap 1 at pixel i (zero beyond the border). The
+    shifts are zero pads, not slice assignments, so that the sum exports to ONNX as pads and adds.
+
+    Returns:
+        (B, channels, h, w).
+    """
+    before, centre, after = taps[:, :channels], taps[:, channels:2 * channels], taps[:, 2 * channels:]
+    length = taps.shape[dim]
+    if dim == 3:
+        return centre + F.pad(before.narrow(3, 0, length - 1), (1, 0)) + F.pad(after.narrow(3, 1, length - 1), (0, 1))
+    return centre + F.pad(before.narrow(2, 0, length - 1), (0, 0, 1, 0)) \
+        + F.pad(after.narrow(2, 1, length - 1), (0, 0, 0, 1))
+
+
 class FeaturePyramid(nn.Module):
     """The FPN of section 4, plus the epipolar transformer of section 3 on source views."""
 
@@ -101,18 +119,21 @@ class FeaturePyramid(nn.Module):
         level3 = self.level3(level2)
         return level0, level1, level2, level3
 
-    def decode(self, level0: Tensor, level1: Tensor, level2: Tensor, level3: Tensor) -> list[Tensor]:
+    def decode(self, level0: Tensor, level1: Tensor, level2: Tensor, level3: Tensor,
+               by_taps: bool | None = None) -> list[Tensor]:
         """Top-down path: encoder levels -> stage features, stage 1 (B, 64, H/8, W/8) first.
 
-        Each upsampled map is summed with its lateral in place; at inference the full-resolution
-        64-channel map is never built (:meth:`_full_resolution_by_taps`).
+        Each upsampled map is summed with its lateral in place; with ``by_taps`` (None: at
+        inference) the full-resolution 64-channel map is never built (:meth:`_full_resolution_by_taps`).
         """
         stage1 = self.output3(level3)
         x = _upsample2(level3).add_(self.lateral2(level2))
         stage2 = self.output2(x)
         x = _upsample2(x).add_(self.lateral1(level1))
         stage3 = self.output1(x)
-        if torch.is_grad_enabled():
+        if by_taps is None:
+            by_taps = not torch.is_grad_enabled()
+        if not by_taps:
             stage4 = self.output0(_upsample2(x).add_(self.lateral0(level0)))
         else:
             stage4 = self._full_resolution_by_taps(x, level0)
@@ -144,15 +165,10 @@ class FeaturePyramid(nn.Module):
         pixels = half.permute(0, 2, 3, 1).reshape(batch, height * width, channels).transpose(1, 2)
         taps = torch.matmul(tap_matrix, pixels).view(batch, 9 * out_channels, height, width)
         taps = F.interpolate(taps, size=(height, full_width), mode="bilinear", align_corners=True)
-        third = 3 * out_channels
-        rows = taps[:, third:2 * third].clone()  # column tap kx = 1, then kx = 0 and 2 shifted
-        rows[..., 1:] += taps[:, :third, :, :-1]
-        rows[..., :-1] += taps[:, 2 * third:, :, 1:]
+        rows = _sum_of_shifted_taps(taps, 3 * out_channels, dim=3)  # column taps kx = 0, 1, 2
         del taps
         rows = F.interpolate(rows, size=(full_height, full_width), mode="bilinear", align_corners=True)
-        out = rows[:, out_channels:2 * out_channels].clone()  # row tap ky = 1, then ky = 0 and 2
-        out[:, :, 1:] += rows[:, :out_channels, :-1]
-        out[:, :, :-1] += rows[:, 2 * out_channels:, 1:]
+        out = _sum_of_shifted_taps(rows, out_channels, dim=2)  # row taps ky = 0, 1, 2
         del rows
         lateral = self.lateral0
         out += F.conv2d(level0, torch.einsum("ocyx,ci->oiyx", weight, lateral.weight[:, :, 0, 0]), padding=1)

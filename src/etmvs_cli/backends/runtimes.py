@@ -1,0 +1,154 @@
+"""The runtimes that run an exported ET-MVSNet graph: ONNX Runtime and OpenVINO.
+
+Each opens a graph file (:mod:`etmvs_cli.backends.onnx_export`) once and then maps the graph's
+inputs (:func:`etmvs_cli.model.graph.graph_inputs`) to its outputs, as numpy arrays. Both are
+optional packages: a missing one is an :class:`InputError` with the line that installs it.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from etmvs_cli.backends.onnx_export import METADATA_KEYS, first_line, graph_info
+from etmvs_cli.errors import InputError
+
+#: What ``--backend`` takes; ``auto`` picks among the installed ones (:func:`resolve_backend`).
+BACKENDS = ("torch", "onnxruntime", "openvino")
+GRAPH_BACKENDS = ("onnxruntime", "openvino")
+#: The Python module each backend needs, and what installs it.
+_MODULES = {"torch": "torch", "onnxruntime": "onnxruntime", "openvino": "openvino"}
+INSTALL_HINTS = {"onnxruntime": "pip install 'etmvs[onnx]'", "openvino": "pip install 'etmvs[openvino]'"}
+
+
+@dataclass(frozen=True)
+class GraphOutput:
+    """depth (H, W); confidence (4, H, W), every stage's; probability1 (D_1, H/8, W/8)."""
+
+    depth: np.ndarray
+    confidence: np.ndarray
+    probability1: np.ndarray
+
+
+def is_installed(backend: str) -> bool:
+    """Whether ``backend``'s package imports (a broken install counts as missing)."""
+    if importlib.util.find_spec(_MODULES[backend]) is None:
+        return False
+    try:
+        importlib.import_module(_MODULES[backend])
+    except ImportError:
+        return False
+    return True
+
+
+def require_backend(backend: str) -> None:
+    """:class:`InputError` with the install line when ``backend``'s package is missing."""
+    if backend not in BACKENDS:
+        raise InputError(f"--backend must be auto or one of {', '.join(BACKENDS)}, got {backend!r}")
+    if not is_installed(backend):
+        raise InputError(f"--backend {backend}: {_MODULES[backend]} is not installed ({INSTALL_HINTS[backend]})")
+
+
+def resolve_backend(backend: str, device_type: str, graph_only: bool = False) -> str:
+    """``backend`` itself (checked installed), or for ``auto`` the fastest installed one for a
+    ``device_type`` ("cpu" / "cuda"): OpenVINO on the CPU (where it measured fastest, see
+    docs/benchmarks.md), else PyTorch; PyTorch on CUDA. ``graph_only``: the weights are an
+    exported graph, so ``auto`` picks among the ONNX backends."""
+    if backend == "auto":
+        if device_type == "cpu" and is_installed("openvino"):
+            return "openvino"
+        if not graph_only:
+            return "torch"
+        backend = "onnxruntime"
+    require_backend(backend)
+    return backend
+
+
+class GraphRuntime:
+    """An exported graph opened by a runtime; :meth:`run` maps inputs to a :class:`GraphOutput`;
+    ``info`` is what its metadata says (:class:`etmvs_cli.backends.onnx_export.GraphInfo`)."""
+
+    backend = ""
+
+    def run(self, inputs: dict[str, np.ndarray]) -> GraphOutput:
+        raise NotImplementedError
+
+
+class OnnxRuntimeGraph(GraphRuntime):
+    """The graph in an ONNX Runtime session: the CUDA execution provider on ``cuda`` (TensorRT's
+    first where installed), the CPU one otherwise."""
+
+    backend = "onnxruntime"
+
+    def __init__(self, path: Path, device_type: str = "cpu"):
+        import onnxruntime
+
+        available = onnxruntime.get_available_providers()
+        providers = ["CPUExecutionProvider"]
+        if device_type == "cuda":
+            wanted = ("TensorrtExecutionProvider", "CUDAExecutionProvider")
+            providers = [p for p in wanted if p in available] + providers
+            if len(providers) == 1:
+                raise InputError("--device cuda with --backend onnxruntime needs onnxruntime-gpu "
+                                 f"(this onnxruntime offers {', '.join(available)})")
+        options = onnxruntime.SessionOptions()
+        options.log_severity_level = 3
+        try:
+            self.session = onnxruntime.InferenceSession(str(path), options, providers=providers)
+        except Exception as error:  # onnxruntime's Fail / InvalidGraph / InvalidProtobuf
+            raise InputError(f"onnxruntime {onnxruntime.__version__} cannot run this graph: {first_line(error)}",
+                             path) from None
+        self.info = graph_info(path, dict(self.session.get_modelmeta().custom_metadata_map))
+        self.providers = self.session.get_providers()
+
+    def run(self, inputs: dict[str, np.ndarray]) -> GraphOutput:
+        return GraphOutput(*self.session.run(None, inputs))
+
+
+class OpenVinoGraph(GraphRuntime):
+    """The graph compiled by OpenVINO for its CPU plugin, tuned for one request at a time.
+
+    Compiled with its dynamic shapes: compiled for the shapes of each input instead, it ran a
+    first request 1.4x faster with half the peak memory, but its final confidences moved by
+    more than 1e-3 on 0.9 % of the reference fixture's pixels (FIXTURES.md allows 0.5 %).
+    """
+
+    backend = "openvino"
+
+    def __init__(self, path: Path, device_type: str = "cpu"):
+        import openvino
+
+        if device_type != "cpu":
+            raise InputError(f"--backend openvino runs on the CPU here; give --device cpu (got {device_type})")
+        core = openvino.Core()
+        try:
+            model = core.read_model(str(path))
+        except Exception as error:
+            raise InputError(f"openvino {openvino.__version__} cannot run this graph: {first_line(error)}",
+                             path) from None
+        self.info = graph_info(path, {key: model.get_rt_info(["framework", key]).astype(str)
+                                      for key in METADATA_KEYS if model.has_rt_info(["framework", key])})
+        try:
+            self.compiled = core.compile_model(model, "CPU", {"PERFORMANCE_HINT": "LATENCY"})
+        except Exception as error:
+            raise InputError(f"openvino {openvino.__version__} cannot run this graph: {first_line(error)}",
+                             path) from None
+        self.request = self.compiled.create_infer_request()
+
+    def run(self, inputs: dict[str, np.ndarray]) -> GraphOutput:
+        results = self.request.infer(inputs)
+        return GraphOutput(*(np.array(results[output]) for output in self.compiled.outputs))
+
+
+def open_graph(backend: str, path: str | Path, device_type: str = "cpu") -> GraphRuntime:
+    """``path`` (an exported graph, checked to be ours) opened by ``backend``."""
+    require_backend(backend)
+    if not Path(path).is_file():
+        raise InputError("no such ONNX file", path)
+    runtime = {"onnxruntime": OnnxRuntimeGraph, "openvino": OpenVinoGraph}.get(backend)
+    if runtime is None:
+        raise InputError(f"--backend {backend} does not run ONNX graphs (use onnxruntime or openvino)", path)
+    return runtime(Path(path), device_type)
