@@ -251,3 +251,16 @@ def test_export_refuses_casmvsnet(tmp_path):
     assert not (tmp_path / "cas.onnx").exists()
     result = run_cli("export", path, "--onnx", tmp_path / "cas.onnx")
     assert_one_line_error(result, "cas.ckpt", "--backend torch")
+
+
+def test_rounded_line_sizes_run_the_same(graph_cache, reference_inputs, reference):
+    """Line counts and lengths rounded up to 64 (what OpenVINO's per-shape compilation is fed):
+    the shapes are multiples of 64, and onnxruntime gives the reference's maps from them."""
+    projections = [reference[f"proj_matrices_stage{s}"] for s in range(1, 5)]
+    depths = reference["depth_values"]
+    rounded = graph_inputs(reference["imgs"], projections, float(depths[0]), float(depths[-1]), line_round_to=64)
+    for name in ("ref_index", "src_index"):
+        assert all(size % 64 == 0 for size in rounded[name].shape)
+        assert rounded[name].shape[0] >= reference_inputs[name].shape[0]
+    out = open_graph("onnxruntime", graph_cache[1]).run(rounded)
+    assert_matches_reference(out.depth, out.confidence, out.probability1, reference)

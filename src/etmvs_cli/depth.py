@@ -308,7 +308,8 @@ def predict_with_flatness(model: torch.nn.Module | GraphRuntime, views: ViewSet,
     if isinstance(model, GraphRuntime):
         from etmvs_cli.model.graph import graph_inputs
 
-        out = model.run(graph_inputs(views.images, views.proj_matrices, views.depth_min, views.depth_max))
+        out = model.run(graph_inputs(views.images, views.proj_matrices, views.depth_min, views.depth_max,
+                                     model.line_round_to))
         kept = out.confidence.prod(0) if confidence == "product" else out.confidence[-1]
         return out.depth, np.ascontiguousarray(kept), flat_share(torch.from_numpy(out.probability1))
     images = torch.from_numpy(views.images).unsqueeze(0).to(device)

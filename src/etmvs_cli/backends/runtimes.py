@@ -72,6 +72,8 @@ class GraphRuntime:
     ``info`` is what its metadata says (:class:`etmvs_cli.backends.onnx_export.GraphInfo`)."""
 
     backend = ""
+    #: what :func:`etmvs_cli.model.graph.graph_inputs` rounds the line sizes to for this runtime
+    line_round_to = 1
 
     def run(self, inputs: dict[str, np.ndarray]) -> GraphOutput:
         raise NotImplementedError
@@ -109,38 +111,58 @@ class OnnxRuntimeGraph(GraphRuntime):
 
 
 class OpenVinoGraph(GraphRuntime):
-    """The graph compiled by OpenVINO for its CPU plugin, tuned for one request at a time.
+    """The graph compiled by OpenVINO's CPU plugin for the shapes of each input met (the last
+    :data:`COMPILED_SHAPES` kept), tuned for one request at a time.
 
-    Compiled with its dynamic shapes: compiled for the shapes of each input instead, it ran a
-    first request 1.4x faster with half the peak memory, but its final confidences moved by
-    more than 1e-3 on 0.9 % of the reference fixture's pixels (FIXTURES.md allows 0.5 %).
+    Static shapes let OpenVINO plan its memory and pick its kernels once: at 1152 x 832 a
+    first request 1.35x faster and half the peak memory of the dynamic graph. Its "snippets"
+    (fused element-wise kernels, static shapes only) are off: with them the final confidences
+    moved by more than 1e-3 on 0.9 % of the reference fixture's pixels (FIXTURES.md allows
+    0.5 %); without, the maps are the dynamic graph's. The line sizes come rounded to
+    :attr:`line_round_to`, so that a scene's views share a few shapes.
     """
 
     backend = "openvino"
+    line_round_to = 64
+    COMPILED_SHAPES = 4
+    CONFIG = {"PERFORMANCE_HINT": "LATENCY", "SNIPPETS_MODE": "DISABLE"}
 
     def __init__(self, path: Path, device_type: str = "cpu"):
         import openvino
 
         if device_type != "cpu":
             raise InputError(f"--backend openvino runs on the CPU here; give --device cpu (got {device_type})")
-        core = openvino.Core()
+        self.core = openvino.Core()
         try:
-            model = core.read_model(str(path))
+            self.model = self.core.read_model(str(path))
         except Exception as error:
             raise InputError(f"openvino {openvino.__version__} cannot run this graph: {first_line(error)}",
                              path) from None
-        self.info = graph_info(path, {key: model.get_rt_info(["framework", key]).astype(str)
-                                      for key in METADATA_KEYS if model.has_rt_info(["framework", key])})
+        self.info = graph_info(path, {key: self.model.get_rt_info(["framework", key]).astype(str)
+                                      for key in METADATA_KEYS if self.model.has_rt_info(["framework", key])})
+        self.path = path
+        self.compiled: dict[tuple, object] = {}
+
+    def _compile(self, shapes: tuple) -> object:
+        import openvino
+
+        self.model.reshape({name: openvino.PartialShape(list(shape)) for name, shape in shapes})
         try:
-            self.compiled = core.compile_model(model, "CPU", {"PERFORMANCE_HINT": "LATENCY"})
+            return self.core.compile_model(self.model, "CPU", self.CONFIG)
         except Exception as error:
             raise InputError(f"openvino {openvino.__version__} cannot run this graph: {first_line(error)}",
-                             path) from None
-        self.request = self.compiled.create_infer_request()
+                             self.path) from None
 
     def run(self, inputs: dict[str, np.ndarray]) -> GraphOutput:
-        results = self.request.infer(inputs)
-        return GraphOutput(*(np.array(results[output]) for output in self.compiled.outputs))
+        shapes = tuple((name, tuple(value.shape)) for name, value in inputs.items())
+        compiled = self.compiled.pop(shapes, None)
+        if compiled is None:
+            compiled = self._compile(shapes)
+            while len(self.compiled) >= self.COMPILED_SHAPES:
+                self.compiled.pop(next(iter(self.compiled)))
+        self.compiled[shapes] = compiled  # the most recent last
+        results = compiled.create_infer_request().infer(inputs)
+        return GraphOutput(*(np.array(results[output]) for output in compiled.outputs))
 
 
 def open_graph(backend: str, path: str | Path, device_type: str = "cpu") -> GraphRuntime:

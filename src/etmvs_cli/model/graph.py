@@ -63,11 +63,14 @@ class EpipolarIndex:
     scatter_index: np.ndarray
 
     @staticmethod
-    def pack(labels: Sequence[tuple[Tensor, Tensor]]) -> "EpipolarIndex":
+    def pack(labels: Sequence[tuple[Tensor, Tensor]], round_to: int = 1) -> "EpipolarIndex":
         """From the per-source ``(ref_labels, src_labels)`` maps (1, h, w) of
         :func:`compute_epipolar_labels`. A source with at most one common line gets none (the
-        network leaves its features unchanged); with no line at all, one dummy line that
-        nothing is scattered from (one slot, on pixel 0) keeps the sequences non-empty."""
+        network leaves its features unchanged). Dummy lines that nothing is scattered from
+        (one slot, on pixel 0) keep the sequences non-empty and round the number of lines up
+        to a multiple of ``round_to``; the lengths are rounded up likewise, with padding, so
+        that a runtime compiling the graph per input shape meets few shapes (the outputs
+        move by float rounding only)."""
         num_sources = len(labels)
         num_pixels = labels[0][0].numel()
         layouts = []
@@ -78,10 +81,13 @@ class EpipolarIndex:
             if common.numel() > 1:
                 layouts.append((view, common.numel(), LineLayout.build(ref_flat, common),
                                 LineLayout.build(src_flat, common)))
+        def rounded(value: int) -> int:
+            return -(-max(value, 1) // round_to) * round_to
+
         num_lines = sum(item[1] for item in layouts)
-        rows = max(num_lines, 1)
-        ref_length = max([item[2].length for item in layouts], default=1)
-        src_length = max([item[3].length for item in layouts], default=1)
+        rows = rounded(num_lines)
+        ref_length = rounded(max([item[2].length for item in layouts], default=1))
+        src_length = rounded(max([item[3].length for item in layouts], default=1))
         ref_index = np.full((rows, ref_length), num_pixels, dtype=np.int64)
         src_index = np.full((rows, src_length), num_sources * num_pixels, dtype=np.int64)
         scatter_index = np.full(num_sources * num_pixels, rows * src_length, dtype=np.int64)
@@ -99,13 +105,15 @@ class EpipolarIndex:
 
 
 def graph_inputs(images: np.ndarray, proj_matrices: Sequence[np.ndarray], depth_min: float,
-                 depth_max: float) -> dict[str, np.ndarray]:
+                 depth_max: float, line_round_to: int = 1) -> dict[str, np.ndarray]:
     """The inputs of :class:`ETMVSNetGraph` for one view set.
 
     Args:
         images: (V, 3, H, W) float32 in [0, 1], reference first.
         proj_matrices: 4 arrays (V, 2, 4, 4), stage 1 first (as :meth:`Scene.load_views` gives them).
         depth_min, depth_max: the depth range.
+        line_round_to: the line count and lengths rounded up to a multiple of this
+            (:meth:`EpipolarIndex.pack`).
 
     Returns:
         numpy arrays by :data:`INPUT_NAMES`: images (V, 3, H, W), rotations (4, S, 3, 3),
@@ -123,7 +131,7 @@ def graph_inputs(images: np.ndarray, proj_matrices: Sequence[np.ndarray], depth_
             translations.append(relative[:, :3, 3:4])
         stage1 = torch.from_numpy(np.ascontiguousarray(proj_matrices[0], dtype=np.float32)).unsqueeze(0)
         labels = compute_epipolar_labels(stage1, height // 8, width // 8)
-    index = EpipolarIndex.pack(labels)
+    index = EpipolarIndex.pack(labels, line_round_to)
     return {
         "images": np.ascontiguousarray(images, dtype=np.float32),
         "rotations": torch.stack(rotations).numpy(),
