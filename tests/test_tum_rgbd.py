@@ -85,3 +85,25 @@ def test_bad_sequences(tmp_path):
     (folder / "groundtruth.txt").unlink()
     with pytest.raises(InputError, match="groundtruth.txt: missing"):
         read_sequence(folder)
+
+
+@needs_sequence
+def test_import_a_tum_sequence(tmp_path):
+    """``etmvs import SEQUENCE --workspace WS`` detects the layout and gives a scene whose
+    cameras are the converted ones, with the readings kept for etmvs eval-depth."""
+    from cli_helpers import run_cli
+    from etmvs_cli.poses.known import detect_format
+
+    assert detect_format(SEQUENCE) == "tum"
+    workspace = tmp_path / "ws"
+    result = run_cli("import", SEQUENCE, "--workspace", workspace)
+    assert result.exit_code == 0, result.output
+    converted = workspace / "import" / "tum"
+    assert len(list((converted / "depth_gt").glob("*.npy"))) == 19
+    scene = Scene(workspace / "scene")
+    assert scene.view_ids == list(range(19))
+    for view in (0, 9, 18):
+        ours = read_cam(workspace / "scene" / "cams" / f"{view:08d}_cam.txt", dtype=np.float64)
+        expected = read_cam(converted / "cams" / f"{view:08d}_cam.txt", dtype=np.float64)
+        np.testing.assert_allclose(ours.extrinsic, expected.extrinsic, atol=1e-6)
+        np.testing.assert_allclose(ours.intrinsic, expected.intrinsic, atol=1e-4)

@@ -22,15 +22,15 @@ from etmvs_cli.cli.reconstruct import (
 @app.command("import")
 @reports_errors
 def import_poses(
-    path: Path = typer.Argument(..., help="A COLMAP model folder (text or binary), a folder with cams/ (MVSNet layout), or a Middlebury *_par.txt file."),
+    path: Path = typer.Argument(..., help="A COLMAP model folder (text or binary), a folder with cams/ (MVSNet layout), a Middlebury *_par.txt file, or a TUM RGB-D sequence folder."),
     workspace: Path = WORKSPACE_OPT,
-    fmt: str = typer.Option("auto", "--format", help="auto, colmap, cams or middlebury."),
+    fmt: str = typer.Option("auto", "--format", help="auto, colmap, cams, middlebury or tum (a TUM RGB-D sequence: rgb/, depth/, assoc.txt, groundtruth.txt; undistorted with the fr1 calibration, its depth readings kept as WS/import/tum/depth_gt for etmvs eval-depth)."),
     images: Path = typer.Option(None, "--images", help="Folder of the images (needed for COLMAP; default: beside the *_par.txt file, or PATH/images for cams)."),
     num_sources: int = NUM_SOURCES_OPT,
     depth_range: str = DEPTH_RANGE_OPT,
     bbox: str = BBOX_OPT,
 ) -> None:
-    """Known poses (COLMAP, MVSNet cams/, Middlebury) into a workspace, skipping structure from motion.
+    """Known poses (COLMAP, MVSNet cams/, Middlebury, TUM RGB-D) into a workspace, skipping structure from motion.
 
     Writes WS/scene in the MVSNet layout; etmvs reconstruct IMAGES --workspace WS then goes on from the depth stage.
     """

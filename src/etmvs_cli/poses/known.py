@@ -15,12 +15,12 @@ from etmvs_cli.io.middlebury import read_par
 from etmvs_cli.io.mvsnet import read_cam
 from etmvs_cli.poses.model import SparseModel
 
-FORMATS = ("auto", "colmap", "middlebury", "cams")
+FORMATS = ("auto", "colmap", "middlebury", "cams", "tum")
 NUM_PLANES = 192
 
 
 def detect_format(path: str | Path) -> str:
-    """``colmap``, ``middlebury`` or ``cams`` for what ``path`` holds; :class:`InputError` if none."""
+    """``colmap``, ``middlebury``, ``cams`` or ``tum`` for what ``path`` holds; :class:`InputError` if none."""
     path = Path(path)
     if path.is_file():
         if path.name.endswith("_par.txt"):
@@ -34,9 +34,12 @@ def detect_format(path: str | Path) -> str:
         return "cams"
     if list(path.glob("*_par.txt")):
         return "middlebury"
+    if (path / "assoc.txt").is_file() and (path / "groundtruth.txt").is_file():
+        return "tum"
     raise InputError(
         "cannot tell what to import: expected a COLMAP model (cameras/images/points3D), a folder "
-        "with cams/ (MVSNet layout) or a Middlebury *_par.txt file",
+        "with cams/ (MVSNet layout), a Middlebury *_par.txt file or a TUM RGB-D sequence "
+        "(assoc.txt, groundtruth.txt)",
         path,
     )
 
@@ -150,6 +153,17 @@ def import_cams(folder: str | Path, image_dir: str | Path | None = None) -> Spar
     )
 
 
+def import_tum(folder: str | Path, work_dir: str | Path) -> SparseModel:
+    """A TUM RGB-D sequence (:mod:`etmvs_cli.io.tum_rgbd`): converted into ``work_dir/tum`` (the
+    undistorted frames, their cams, and ``depth_gt/`` with the sensor's readings, for
+    ``etmvs eval-depth``), then imported as an MVSNet folder, depth ranges from the readings."""
+    from etmvs_cli.io.tum_rgbd import write_sequence_scene
+
+    model = import_cams(write_sequence_scene(folder, Path(work_dir) / "tum"))
+    model.source = "tum"
+    return model
+
+
 def import_poses(path: str | Path, work_dir: str | Path, fmt: str = "auto",
                  image_dir: str | Path | None = None) -> SparseModel:
     """Dispatch on ``fmt`` (``auto`` detects it, :func:`detect_format`); ``work_dir`` takes
@@ -163,4 +177,6 @@ def import_poses(path: str | Path, work_dir: str | Path, fmt: str = "auto",
         return import_colmap(path, image_dir, work_dir)
     if fmt == "middlebury":
         return import_middlebury(path, image_dir)
+    if fmt == "tum":
+        return import_tum(path, work_dir)
     return import_cams(path, image_dir)
