@@ -103,8 +103,9 @@ def main() -> int:
         root = Path(tmp)
         scene, theirs_pfm = root / "scenes" / "dino", root / "theirs.pfm"
         make_upsampled_scene(scene, args.scale)
-        env = os.environ | {"ETMVS_CACHE": str(root / "cache")}
-        os.environ["ETMVS_CACHE"] = env["ETMVS_CACHE"]  # the graphs are exported here, before any timing
+        # the graphs are exported here by the forward-pass runs, before any whole-process timing;
+        # the children inherit it
+        os.environ["ETMVS_CACHE"] = str(root / "cache")
 
         def ours(backend: str) -> list[str]:
             return [sys.executable, "-m", "etmvs_cli", "depth", str(scene), "--out", str(root / backend),
@@ -122,7 +123,7 @@ def main() -> int:
         for index in range(args.repeats):
             for backend in ["authors", *backends]:
                 command = theirs if backend == "authors" else ours(backend)
-                run = run_child(command, env if backend != "authors" else None)
+                run = run_child(command)
                 runs[backend].append(run)
                 print(f"  whole process {index + 1}: {backend:12s} {run.seconds:7.2f} s  (CPU {run.cpu_seconds:6.2f} s)"
                       f"  peak {run.peak_gb:5.2f} GB", flush=True)

@@ -187,9 +187,7 @@ def resolve_graph(options: DepthOptions, weights: Path, architecture: str, hypot
     """``options`` with the backend resolved (:func:`resolve_backend` for the device) and, for
     an ONNX backend, the graph it runs: ``weights`` itself when it is one, else the checkpoint's
     graph exported once into the cache (:func:`etmvs_cli.backends.onnx_export.cached_graph`)."""
-    device_type = "cpu" if options.device == "auto" and not torch.cuda.is_available() \
-        else resolve_device(options.device).type
-    backend = resolve_backend(options.backend, device_type, graph_only=is_graph_file(weights))
+    backend = resolve_backend(options.backend, resolve_device(options.device).type, graph_only=is_graph_file(weights))
     if backend not in GRAPH_BACKENDS:
         if is_graph_file(weights):
             raise InputError("an ONNX graph runs with --backend onnxruntime or openvino, not torch", weights)

@@ -16,19 +16,18 @@ def check_graph(graph: str | Path, checkpoint: str | Path) -> float | None:
         return None
     import torch
 
-    from etmvs_cli.backends.onnx_export import read_graph_info, sample_view_set
+    from etmvs_cli.backends.onnx_export import sample_view_set
     from etmvs_cli.backends.runtimes import OnnxRuntimeGraph
     from etmvs_cli.model import ETMVSNet, load_checkpoint
-    from etmvs_cli.model.inference import prepare_for_inference
-
-    info = read_graph_info(graph)
     from etmvs_cli.model.graph import graph_inputs
+    from etmvs_cli.model.inference import prepare_for_inference
 
     images, projections, depth_min, depth_max = sample_view_set()
     inputs = graph_inputs(images, projections, depth_min, depth_max)
-    depth = OnnxRuntimeGraph(Path(graph)).run(inputs).depth
-    network = prepare_for_inference(load_checkpoint(checkpoint, ETMVSNet(info.hypotheses.ndepths,
-                                                                         info.hypotheses.depth_ratios)))
+    runtime = OnnxRuntimeGraph(Path(graph))
+    depth = runtime.run(inputs).depth
+    hypotheses = runtime.info.hypotheses
+    network = prepare_for_inference(load_checkpoint(checkpoint, ETMVSNet(hypotheses.ndepths, hypotheses.depth_ratios)))
     bounds = torch.from_numpy(inputs["depth_range"])
     with torch.inference_mode():
         stacks = [torch.from_numpy(p).unsqueeze(0) for p in projections]

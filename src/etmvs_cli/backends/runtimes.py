@@ -7,7 +7,7 @@ optional packages: a missing one is an :class:`InputError` with the line that in
 
 from __future__ import annotations
 
-import importlib.util
+import importlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -35,8 +35,6 @@ class GraphOutput:
 
 def is_installed(backend: str) -> bool:
     """Whether ``backend``'s package imports (a broken install counts as missing)."""
-    if importlib.util.find_spec(_MODULES[backend]) is None:
-        return False
     try:
         importlib.import_module(_MODULES[backend])
     except ImportError:
@@ -104,7 +102,6 @@ class OnnxRuntimeGraph(GraphRuntime):
             raise InputError(f"onnxruntime {onnxruntime.__version__} cannot run this graph: {first_line(error)}",
                              path) from None
         self.info = graph_info(path, dict(self.session.get_modelmeta().custom_metadata_map))
-        self.providers = self.session.get_providers()
 
     def run(self, inputs: dict[str, np.ndarray]) -> GraphOutput:
         return GraphOutput(*self.session.run(None, inputs))

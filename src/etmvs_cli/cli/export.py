@@ -36,16 +36,12 @@ def export(
     """
     from etmvs_cli.backends.onnx_export import export_onnx
     from etmvs_cli.depth import DepthOptions, resolve_hypotheses, resolve_weights
-    from etmvs_cli.weights.record import hypotheses_problem
 
     if onnx.suffix.lower() != ".onnx":
         fail(f"--onnx must name a .onnx file, got {onnx}")
     checkpoint = resolve_weights(weights)
     options = DepthOptions(weights=checkpoint, ndepths=parse_per_stage(ndepths, parse_int_list, "--ndepths"),
                            depth_ratios=parse_per_stage(depth_ratios, parse_float_list, "--depth-ratios"))
-    problem = hypotheses_problem(options.ndepths, options.depth_ratios)
-    if problem:
-        fail(problem)
     hypotheses = resolve_hypotheses(options, checkpoint)
     with console.status(f"exporting {checkpoint.name} to ONNX (about a minute on two cores)"):
         info = export_onnx(checkpoint, onnx, hypotheses)

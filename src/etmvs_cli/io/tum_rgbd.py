@@ -148,35 +148,36 @@ def write_sequence_scene(folder: str | Path, out_dir: str | Path, num_sources: i
         with atomic_path(out_dir / "depth_gt" / f"{view:08d}.npy") as tmp:
             with open(tmp, "wb") as handle:
                 np.save(handle, depth)
-    points, observations = _lifted_points(camera, extrinsics, depths)
-    centers = np.array([np.linalg.inv(e)[:3, 3] for e in extrinsics])
+    to_world = [frame.camera_to_world for frame in frames]
+    points, observations = _lifted_points(camera, to_world, extrinsics, depths)
+    centers = np.array([pose[:3, 3] for pose in to_world])
     write_pair(out_dir / "pair.txt", select_sources(pair_scores(centers, points, observations), num_sources))
     return out_dir
 
 
-def _lifted_points(camera: np.ndarray, extrinsics: list[np.ndarray],
+def _lifted_points(camera: np.ndarray, to_world: list[np.ndarray], extrinsics: list[np.ndarray],
                    depths: list[np.ndarray]) -> tuple[np.ndarray, list[np.ndarray]]:
-    """Points (P, 3) lifted from every :data:`POINT_STRIDE`-th pixel of each depth map, and per
-    view the indices of the points it sees: inside the image, in front, and within 5 % of its
-    own depth reading there."""
+    """Points (P, 3) lifted from every :data:`POINT_STRIDE`-th pixel of each depth map (its
+    camera-to-world pose in ``to_world``), and per view the indices of the points it sees
+    (world-to-camera ``extrinsics``): inside the image, in front, and within 5 % of its own
+    depth reading there."""
+    from etmvs_cli.geometry.view_selection import project
+
     height, width = depths[0].shape
     rows, cols = np.mgrid[0:height:POINT_STRIDE, 0:width:POINT_STRIDE]
+    rays = np.linalg.inv(camera)
     lifted = []
-    for extrinsic, depth in zip(extrinsics, depths):
+    for pose, depth in zip(to_world, depths):
         z = depth[rows, cols]
         keep = z > 0
-        pixels = np.stack([cols[keep], rows[keep], np.ones(keep.sum())]) * z[keep]
-        camera_points = np.linalg.inv(camera) @ pixels
-        world = np.linalg.inv(extrinsic) @ np.vstack([camera_points, np.ones(keep.sum())])
-        lifted.append(world[:3].T)
+        camera_points = rays @ (np.stack([cols[keep], rows[keep], np.ones(keep.sum())]) * z[keep])
+        lifted.append(camera_points.T @ pose[:3, :3].T + pose[:3, 3])
     points = np.concatenate(lifted)
     observations = []
     for extrinsic, depth in zip(extrinsics, depths):
-        in_camera = points @ extrinsic[:3, :3].T + extrinsic[:3, 3]
-        z = in_camera[:, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u = np.round(camera[0, 0] * in_camera[:, 0] / z + camera[0, 2]).astype(np.int64, copy=False)
-            v = np.round(camera[1, 1] * in_camera[:, 1] / z + camera[1, 2]).astype(np.int64, copy=False)
+        pixels, z = project(camera, extrinsic, points)
+        with np.errstate(invalid="ignore"):
+            u, v = (np.round(pixels[:, axis]).astype(np.int64) for axis in (0, 1))
         inside = (z > 0) & (u >= 0) & (u < width) & (v >= 0) & (v < height)
         reading = np.zeros_like(z)
         reading[inside] = depth[v[inside], u[inside]]

@@ -28,7 +28,7 @@ from torch import Tensor, nn
 
 from etmvs_cli.model.cost_volume import variance_cost_volume
 from etmvs_cli.model.epipolar_transformer import EpipolarTransformer, sine_position_encoding
-from etmvs_cli.model.etmvsnet import EpipolarLabels, StageOutput, check_network_inputs, compute_epipolar_labels
+from etmvs_cli.model.etmvsnet import EpipolarLabels, StageOutput, check_network_inputs, resolve_epipolar_labels
 from etmvs_cli.model.features import BASE_CHANNELS, encoder_level
 from etmvs_cli.model.regularizer import CostRegularizer
 
@@ -206,9 +206,8 @@ class CasMVSNet(nn.Module):
         device, dtype = images.device, images.dtype
         labels = None
         if self.use_epipolar_transformer:
-            if epipolar_labels is None:
-                epipolar_labels = compute_epipolar_labels(proj_matrices[0], height // 4, width // 4)
-            labels = [(ref.to(device), src.to(device)) for ref, src in epipolar_labels]
+            labels = resolve_epipolar_labels(epipolar_labels, proj_matrices[0], (height // 4, width // 4), num_views,
+                                             device)
         stage_features = self.features(images, labels)
         depth_min = depth_min.to(device, dtype)
         depth_max = depth_max.to(device, dtype)

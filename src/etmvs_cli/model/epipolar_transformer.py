@@ -51,6 +51,12 @@ def sine_position_encoding(channels: int, height: int, width: int) -> Tensor:
     return torch.cat((encode(rows), encode(cols)), dim=2).permute(2, 0, 1).contiguous()
 
 
+def common_labels(ref_labels: Tensor, src_labels: Tensor) -> Tensor:
+    """The line labels (ascending, 0 = on no line excluded) that both (h*w,) label maps carry."""
+    common = torch.unique(ref_labels[ref_labels != 0])
+    return common[torch.isin(common, src_labels[src_labels != 0])]
+
+
 @dataclass(frozen=True)
 class LineLayout:
     """Where the pixels of one view sit in the padded line sequences.
@@ -176,8 +182,7 @@ class EpipolarTransformer(nn.Module):
                      position: Tensor) -> Tensor | None:
         """One pair: (C, h, w) features, (h*w,) labels, (C, h*w) encoding -> (C, h, w) or None."""
         channels, height, width = src.shape
-        common = torch.unique(ref_labels[ref_labels != 0])
-        common = common[torch.isin(common, src_labels[src_labels != 0])]
+        common = common_labels(ref_labels, src_labels)
         num_lines = common.numel()
         if num_lines <= 1:
             return None

@@ -75,6 +75,18 @@ def compute_epipolar_labels(proj_stage1: Tensor, height: int, width: int) -> lis
     return labels
 
 
+def resolve_epipolar_labels(epipolar_labels: EpipolarLabels | None, proj_stage1: Tensor, grid: tuple[int, int],
+                            num_views: int, device: torch.device) -> list[tuple[Tensor, Tensor]]:
+    """The line labels a network's epipolar transformer attends along, on ``device``: the given
+    ones (one pair per source view, else :class:`InputError`), or for None those of
+    :func:`compute_epipolar_labels` on the (h, w) ``grid`` of ``proj_stage1`` (B, V, 2, 4, 4)."""
+    if epipolar_labels is None:
+        epipolar_labels = compute_epipolar_labels(proj_stage1, *grid)
+    if len(epipolar_labels) != num_views - 1:
+        raise InputError(f"epipolar_labels has {len(epipolar_labels)} pairs for {num_views - 1} source views")
+    return [(ref.to(device), src.to(device)) for ref, src in epipolar_labels]
+
+
 #: The authors' DTU test-time hypotheses per stage and refined half-widths (their ``--ndepths``
 #: and ``--depth_inter_r``), what weights whose card recommends none are run with.
 AUTHORS_NDEPTHS = (8, 8, 4, 4)
@@ -133,11 +145,8 @@ class ETMVSNet(nn.Module):
         device, dtype = images.device, images.dtype
         labels = None
         if self.use_epipolar_transformer:
-            if epipolar_labels is None:
-                epipolar_labels = compute_epipolar_labels(proj_matrices[0], height // 8, width // 8)
-            if len(epipolar_labels) != num_views - 1:
-                raise InputError(f"epipolar_labels has {len(epipolar_labels)} pairs for {num_views - 1} source views")
-            labels = [(ref.to(device), src.to(device)) for ref, src in epipolar_labels]
+            labels = resolve_epipolar_labels(epipolar_labels, proj_matrices[0], (height // 8, width // 8), num_views,
+                                             device)
         stage_features = self.features(images, labels)
         depth_min = depth_min.to(device, dtype)
         depth_max = depth_max.to(device, dtype)

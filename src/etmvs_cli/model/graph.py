@@ -37,7 +37,7 @@ from etmvs_cli.model.cost_volume import (
     sampling_grid,
     view_weight,
 )
-from etmvs_cli.model.epipolar_transformer import LineLayout, sine_position_encoding
+from etmvs_cli.model.epipolar_transformer import LineLayout, common_labels, sine_position_encoding
 from etmvs_cli.model.etmvsnet import NUM_STAGES, ETMVSNet, compute_epipolar_labels
 from etmvs_cli.model.hypotheses import initial_hypotheses, inverse_depth_bounds, refined_hypotheses
 
@@ -76,8 +76,7 @@ class EpipolarIndex:
         layouts = []
         for view, (ref_labels, src_labels) in enumerate(labels):
             ref_flat, src_flat = ref_labels.reshape(-1).long(), src_labels.reshape(-1).long()
-            common = torch.unique(ref_flat[ref_flat != 0])
-            common = common[torch.isin(common, src_flat[src_flat != 0])]
+            common = common_labels(ref_flat, src_flat)
             if common.numel() > 1:
                 layouts.append((view, common.numel(), LineLayout.build(ref_flat, common),
                                 LineLayout.build(src_flat, common)))
