@@ -16,7 +16,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from cli_helpers import assert_one_line_error, noise_photos, run_cli
-from etmvs_cli.evaluation.image_metrics import masked_psnr, masked_ssim, ssim_map
+from etmvs_cli.evaluation.image_metrics import exposure_matched, masked_psnr, masked_ssim, ssim_map
+from etmvs_cli.errors import InputError
 from etmvs_cli.report import write_report
 from etmvs_cli.surface.clean import CleanOptions, PointIndex, clean_mesh, far_area_share
 from etmvs_cli.surface.export import read_glb_json, upright_rotation, viewer_orbit, write_glb, write_obj
@@ -102,6 +103,33 @@ def test_texture_reproduces_a_photo_it_never_saw(scene, textured):
     one_view, _ = texture_mesh(scene.vertices, scene.triangles, scene.views[:4], TextureOptions(size=1024, blend_views=1))
     assert masked_psnr(render_textured(one_view, held.intrinsic, held.extrinsic, held.height, held.width)[0],
                        photo, covered) > texture_psnr  # one view is the sharper where the surface is exact
+
+
+def test_exposure_matched_scores_a_rendering_at_the_held_back_photos_exposure(scene, textured, tmp_path):
+    """The held-back camera's photo taken at 0.8 the exposure of the four the texture saw: as
+    rendered, PSNR counts the exposure on every pixel; brought to the photo's exposure, the
+    rendering scores as the same photo at the same exposure does."""
+    mesh, _ = textured
+    held = scene.views[4]
+    darker = photograph(scene.vertices, scene.triangles, held.extrinsic, tmp_path / "darker.png", exposure=0.8).load_rgb()
+    image, covered = render_textured(mesh, held.intrinsic, held.extrinsic, held.height, held.width)
+    same_exposure = masked_psnr(image, held.load_rgb(), covered)
+    assert masked_psnr(image, darker, covered) < same_exposure - 8.0
+    assert masked_psnr(exposure_matched(image, darker, covered), darker, covered) > same_exposure - 1.5
+
+
+def test_equal_and_score_weighted_blends(scene, textured):
+    """Both blends reproduce the held-back photo on exact geometry; an unknown weighting is refused."""
+    held = scene.views[4]
+    by_score, _ = texture_mesh(scene.vertices, scene.triangles, scene.views[:4],
+                               TextureOptions(size=1024, blend_weights="area"))
+    equal = render_textured(textured[0], held.intrinsic, held.extrinsic, held.height, held.width)
+    weighted = render_textured(by_score, held.intrinsic, held.extrinsic, held.height, held.width)
+    covered = equal[1] & weighted[1]
+    assert masked_psnr(weighted[0], held.load_rgb(), covered) > 31.0
+    assert 0 < np.abs(equal[0][covered].astype(int) - weighted[0][covered]).mean() < 2.0
+    with pytest.raises(InputError, match="blend weights must be one of equal, area"):
+        TextureOptions(blend_weights="median").validate()
 
 
 def test_texture_coordinates_and_vertices(scene, textured):

@@ -1,4 +1,5 @@
-"""PSNR and SSIM of a rendering against a photo, over the pixels a mask keeps."""
+"""PSNR and SSIM of a rendering against a photo, over the pixels a mask keeps, and the rendering
+brought to the photo's exposure."""
 
 from __future__ import annotations
 
@@ -40,3 +41,13 @@ def masked_ssim(image: np.ndarray, reference: np.ndarray, mask: np.ndarray) -> f
     inner = cv2.erode(mask.astype(np.uint8), np.ones((11, 11), np.uint8)).astype(bool)
     values = ssim_map(image, reference)[inner]
     return float(values.mean()) if values.size else float("nan")
+
+
+def exposure_matched(image: np.ndarray, reference: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8 ``image`` times one gain per channel, the least-squares fit of ``image``
+    to ``reference`` over the ``mask`` (H, W) pixels: a photo's exposure (shutter, gain, white
+    balance) is its camera's choice, which no rendering of a surface can know."""
+    rendered = image[mask].astype(np.float64)
+    photo = reference[mask].astype(np.float64)
+    gains = (rendered * photo).sum(axis=0) / np.maximum((rendered * rendered).sum(axis=0), 1e-12)
+    return np.clip(image.astype(np.float64) * gains + 0.5, 0, 255).astype(np.uint8)

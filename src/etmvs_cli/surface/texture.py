@@ -22,10 +22,12 @@ from the best one, as in OpenMVS's TextureMesh and mvs-texturing (Waechter et al
    that the patches fill the texture, packed in shelves. Texture coordinates are the faces'
    projections into their photo, mapped into the atlas.
 5. **Blend.** Each texel a face covers is repainted with the mean of the face's best few views
-   (:attr:`TextureOptions.blend_views`), weighted by their scores. The surface is never exactly
-   where the photos put it, and where it is off, a few views agree on a colour better than one:
-   on photos held back from the texture this scores higher in PSNR and SSIM than the one view,
-   at a small cost in sharpness (docs/model.md has the figures).
+   (:attr:`TextureOptions.blend_views`), each weighing the same (or by its score, see
+   :attr:`TextureOptions.blend_weights`). The surface is never exactly where the photos put it,
+   and where it is off, a few views agree on a colour better than one: on photos held back from
+   the texture this scores higher in PSNR and SSIM than the one view, at a small cost in
+   sharpness; weighting by score lets the nearest photos, whose pixels a surface error shifts
+   the most, outweigh the rest, and scores lower (docs/textured_model.md has the figures).
 
 Faces no photo sees whole get one 2 x 2 texel cell each, in the mean colour of their corners
 (the mesh's vertex colours, from the fused points) or grey.
@@ -50,6 +52,8 @@ MAX_TEXTURE_SIZE = 16384
 MAX_OBLIQUE_DEGREES = 80.0
 #: grey of the faces no photo sees
 UNSEEN_GREY = 128
+#: how the views blended into a texel weigh (see :class:`TextureOptions`)
+BLEND_WEIGHTS = ("equal", "area")
 
 
 @dataclass
@@ -62,8 +66,10 @@ class TextureOptions:
     - ``fill``: share of the atlas the patches are first sized to cover.
     - ``max_colour_difference``: a face's candidate view whose colour differs from the median
       of its candidates by more than this (0-255) is dropped (0: none is).
-    - ``blend_views``: each texel is the score-weighted mean of its face's best views, this
-      many at most (1: the patch's own photo alone, the sharpest and the most seams).
+    - ``blend_views``: each texel is the mean of its face's best views, this many at most (1:
+      the patch's own photo alone, the sharpest and the most seams).
+    - ``blend_weights``: ``"equal"`` (each of those views weighs the same) or ``"area"`` (each
+      weighs its score, the face's projected area in it).
     """
 
     size: int = 4096
@@ -74,6 +80,7 @@ class TextureOptions:
     fill: float = 0.75
     max_colour_difference: float = 40.0
     blend_views: int = 16
+    blend_weights: str = "equal"
 
     def validate(self) -> None:
         size = self.size
@@ -87,6 +94,8 @@ class TextureOptions:
                              f"{available / 2**30:.1f} GiB are free; choose a smaller one")
         if self.blend_views < 1:
             raise InputError(f"--texture-views must be at least 1, got {self.blend_views}")
+        if self.blend_weights not in BLEND_WEIGHTS:
+            raise InputError(f"blend weights must be one of {', '.join(BLEND_WEIGHTS)}, not {self.blend_weights!r}")
         if self.blend_views > self.candidates:
             raise InputError(f"blending {self.blend_views} views needs as many candidates, not {self.candidates}")
         if self.padding < 0 or self.smooth_rounds < 0 or not 0 < self.fill <= 1 or self.max_colour_difference < 0:
@@ -489,7 +498,8 @@ def texture_mesh(vertices: np.ndarray, triangles: np.ndarray, views: Sequence[Te
         _paint_unseen(texture, atlas, colours)
     face_uvs = _texture_coordinates(atlas, corner_pixels, patch, unseen_faces, options.size)
     if options.blend_views > 1:
-        blend_views(texture, face_uvs, vertices, triangles, candidates, gains, views, options.blend_views)
+        blend_views(texture, face_uvs, vertices, triangles, candidates, gains, views, options.blend_views,
+                    by_score=options.blend_weights == "area")
     report = TextureReport(faces=len(triangles), unseen_faces=len(unseen_faces),
                            patches=num_patches - (len(unseen_faces) > 0), views_used=len(np.unique(labels[labels >= 0])),
                            scale=round(atlas.scale, 4), seconds=round(time.perf_counter() - started, 3))
@@ -533,16 +543,17 @@ def _sample(image: np.ndarray, pixels: np.ndarray) -> np.ndarray:
 
 
 def blend_views(texture: np.ndarray, face_uvs: np.ndarray, vertices: np.ndarray, triangles: np.ndarray,
-                candidates: _Candidates, gains: np.ndarray, views: Sequence[TextureView], count: int) -> None:
+                candidates: _Candidates, gains: np.ndarray, views: Sequence[TextureView], count: int,
+                by_score: bool = False) -> None:
     """Repaint, in place, each texel of ``texture`` that a face covers with the mean of its
-    face's best ``count`` views, weighted by their scores (exposure-levelled by ``gains``):
-    where the surface is off, a few views agree on a colour better than one does. The patches'
-    padding keeps the plain copy of the patch's own photo."""
+    face's best ``count`` views (exposure-levelled by ``gains``), each weighing the same, or its
+    score with ``by_score``: where the surface is off, a few views agree on a colour better than
+    one does. The patches' padding keeps the plain copy of the patch's own photo."""
     size = texture.shape[0]
     texels, faces, weights = atlas_texels(face_uvs, size)
     points = np.einsum("nc,ncd->nd", weights, vertices[triangles[faces]])  # (T, 3) each texel's surface point
     chosen = candidates.views[:, :count]
-    score = np.where(chosen >= 0, candidates.scores[:, :count], 0.0)
+    score = np.where(chosen >= 0, candidates.scores[:, :count] if by_score else 1.0, 0.0)
     share = (score / np.maximum(score.sum(axis=1, keepdims=True), 1e-30)).astype(np.float32)
     total = np.zeros((len(texels), 3), np.float32)
     weight_sum = np.zeros(len(texels), np.float32)
