@@ -86,9 +86,10 @@ class FusionStageOptions:
     method: str = "dynamic"
     device: str = "auto"
     cluster: ClusterOptions = field(default_factory=ClusterOptions)
+    sky: bool = True
 
     def settings(self) -> dict:
-        return {"conf": self.conf, "method": self.method}
+        return {"conf": self.conf, "method": self.method, "sky": self.sky}
 
 
 @dataclass
@@ -428,7 +429,7 @@ def _run_fusion(run: _Run) -> dict:
     from etmvs_cli.fusion import FusionOptions, fuse_workspace
 
     opts = run.options.fusion
-    options = FusionOptions(method=opts.method, conf=opts.conf, device=opts.device, cluster=opts.cluster)
+    options = FusionOptions(method=opts.method, conf=opts.conf, device=opts.device, cluster=opts.cluster, sky=opts.sky)
     run.progress.begin("fusion", None)
     options.validate()
     result = fuse_workspace(run.ws.depth_dir, run.ws.cloud_path, options,
@@ -437,6 +438,8 @@ def _run_fusion(run: _Run) -> dict:
     points = int(len(result.points))
     if result.outside_masks:
         run.progress.note(f"fusion: {result.outside_masks:,} points outside the masks left out")
+    if result.sky_points is not None:
+        run.progress.note(f"fusion: {result.sky_points:,} points on the sky of some view left out")
     notes = low_keep_notes(result.views, options.for_workspace(run.ws.depth_dir).confidence_threshold(), options.method)
     for note in notes:
         run.progress.note(note)
@@ -445,6 +448,8 @@ def _run_fusion(run: _Run) -> dict:
     if write_cloud_preview(run.ws.depth_dir, result.points, result.colors, run.ws.cloud_preview_path):
         run.summary["outputs"]["cloud_preview"] = run.ws.relative(run.ws.cloud_preview_path)
     masked = {} if result.outside_masks is None else {"outside_masks": result.outside_masks}
+    if result.sky_points is not None:
+        masked["sky_points"] = result.sky_points
     return {"points": points, **masked, "low_keep_notes": notes}
 
 
@@ -453,8 +458,12 @@ def _run_mesh(run: _Run) -> dict:
     from etmvs_cli.masks import depth_mask_views
 
     run.progress.begin("mesh", 1)
-    result = mesh_from_ply(run.ws.cloud_path, run.ws.mesh_path, run.options.mesh.mesher_options(),
-                           masks=depth_mask_views(run.ws.depth_dir))
+    masks = depth_mask_views(run.ws.depth_dir)
+    if run.options.fusion.sky:
+        from etmvs_cli.sky import read_sky_masks, sky_dir_for
+
+        masks += read_sky_masks(sky_dir_for(run.ws.cloud_path), run.ws.depth_dir)
+    result = mesh_from_ply(run.ws.cloud_path, run.ws.mesh_path, run.options.mesh.mesher_options(), masks=masks)
     comments = _frame_comments(run)
     if comments:  # open3d writes the mesh without them
         from etmvs_cli.io.ply import add_ply_comments

@@ -76,6 +76,11 @@ def fuse(
         "--masks", help="Folder of object masks named like the views (00000000.png), at the depth maps' size "
                         "(white = keep): a point that a view sees on a black pixel is left out, and so is a mesh "
                         "face. Default: WORKSPACE/masks/, which etmvs depth writes where it had masks.")] = None,
+    sky: Annotated[bool, typer.Option(
+        "--sky", help="Also leave out points (and mesh faces) that a view sees on its sky: the smooth, bright, "
+                      "not warm region at the top of its image (WORKSPACE/images/) that the fused points leave "
+                      "empty. The masks used go to <out stem>_sky/. Off here, as in the published fusion; "
+                      "etmvs reconstruct does it by default.")] = False,
     cluster: str = CLUSTER_OPT,
     ray_address: Optional[str] = RAY_ADDRESS_OPT,
     ray_actors: int = RAY_ACTORS_OPT,
@@ -100,7 +105,7 @@ def fuse(
     given = {"conf": conf} if conf is not None else {}
     options = FusionOptions(**{**settings, "method": method, **given}, views=parse_int_list(views, "--views"),
                             device=device, min_views=min_views, max_reproj_px=max_reproj_px,
-                            max_rel_depth=max_rel_depth, normals=normals, save_masks=save_masks, masks=masks, workers=workers,
+                            max_rel_depth=max_rel_depth, normals=normals, save_masks=save_masks, masks=masks, sky=sky, workers=workers,
                             cluster=cluster_options(cluster, ray_address, ray_actors, ray_cpus))
     options.validate()
 
@@ -113,12 +118,19 @@ def fuse(
         console.print(f"masks in {result.mask_dir}")
     if result.outside_masks:
         console.print(f"{result.outside_masks:,} points outside the object masks left out")
+    if result.sky_points is not None:
+        console.print(f"{result.sky_points:,} points on the sky of some view left out")
     if mesh is not None:
         with console.status("meshing (screened Poisson)"):
             from etmvs_cli.masks import depth_mask_views
 
+            carving = depth_mask_views(workspace, masks)
+            if sky:
+                from etmvs_cli.sky import read_sky_masks, sky_dir_for
+
+                carving += read_sky_masks(sky_dir_for(result.ply_path), workspace)
             meshed = mesh_point_cloud(result.points, result.normals, result.colors, mesh, mesh_options,
-                                      masks=depth_mask_views(workspace, masks))
+                                      masks=carving)
         console.print(f"[green]wrote[/] {meshed.path} ({meshed.num_vertices:,} vertices, "
                       f"{meshed.num_triangles:,} triangles; {meshed.stray_points:,} stray points far from the rest "
                       "left out)")

@@ -187,6 +187,7 @@ def reconstruct(
     depth_ratios: str = DEPTH_RATIOS_OPT,
     conf: float = typer.Option(None, "--conf", help="Fusion confidence threshold (default: the one the weights' card recommends, from their calibration; 0.55, the DTU preset, for weights without one)."),
     adapt: float = typer.Option(0.0, "--adapt", help="Before the depth maps, fine-tune a copy of the weights on the scene's own views for at most this many minutes (self-supervised, held by the depth loss on a few synthetic scenes textured with its photos); the copy is kept as WS/depth/adapted.ckpt and reported in summary.json. 0: no adaptation."),
+    sky: bool = typer.Option(True, "--sky/--no-sky", help="Leave out fused points and mesh faces that a photo sees on its sky (the smooth, bright, not warm region at the photo's top that the fused points leave empty): the halo of sky-coloured points along the roof lines of outdoor captures. The masks used are written to WS/fused_sky/ (docs/reconstruct.md)."),
     mesh: bool = typer.Option(True, "--mesh/--no-mesh", help="Mesh the fused cloud (Poisson) as the last stage."),
     mesh_depth: int = typer.Option(None, "--mesh-depth", help="Poisson octree depth (default: the mesher's)."),
     mesh_far: float = MESH_FAR_OPT,
@@ -247,7 +248,7 @@ def reconstruct(
                                 ndepths=parse_per_stage(ndepths, parse_int_list, "--ndepths"),
                                 depth_ratios=parse_per_stage(depth_ratios, parse_float_list, "--depth-ratios"),
                                 arch=arch, backend=backend, cluster=on_cluster),
-        fusion=FusionStageOptions(conf=conf, device=device, cluster=on_cluster),
+        fusion=FusionStageOptions(conf=conf, device=device, cluster=on_cluster, sky=sky),
         mesh=MeshStageOptions(enabled=mesh, depth=mesh_depth, far_spacings=mesh_far, min_piece_share=mesh_min_piece),
         model=ModelStageOptions(enabled=texture, faces=faces, texture_size=texture_size, texture_views=texture_views),
     )

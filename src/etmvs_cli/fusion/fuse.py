@@ -10,6 +10,7 @@ could not be kept anyway.
 from __future__ import annotations
 
 import json
+import shutil
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, replace
@@ -130,6 +131,10 @@ class FusionOptions:
     - ``masks``: a folder of object masks ``%08d.png`` at the depth maps' size; by default the
       workspace's own ``masks/`` where the depth stage wrote them. A fused point that a view
       sees on a masked pixel is left out (:func:`etmvs_cli.masks.carve`).
+    - ``sky``: also leave out a fused point that a view sees on its sky (:mod:`etmvs_cli.sky`:
+      the smooth, bright, not warm region at the top of the photo that the fused points leave
+      empty): the halo of sky-coloured points along roof lines. The masks used are written to
+      ``<stem>_sky/`` beside the cloud.
     - ``workers``: reference views fused at the same time, each in its own thread with
       single-threaded tensor operations (0: one per PyTorch CPU thread, at most 4, on the CPU;
       one on CUDA); the result does not depend on it.
@@ -154,6 +159,7 @@ class FusionOptions:
     normal_neighbours: int = 20
     save_masks: bool = False
     masks: Path | None = None
+    sky: bool = False
     write_stats: bool = True
     workers: int = 0
     chunk_pairs: int = 1 << 18
@@ -280,6 +286,8 @@ class FusionResult:
     seconds: dict[str, float] = field(default_factory=dict)
     #: fused points left out because a view's mask covers them (None: no masks)
     outside_masks: int | None = None
+    #: fused points left out because a view sees them on its sky (None: ``sky`` off)
+    sky_points: int | None = None
 
     @property
     def num_points(self) -> int:
@@ -331,6 +339,17 @@ def fuse_workspace(
         points, colors = points[keep], colors[keep]
         normals = None if normals is None else normals[keep]
     outside = None if keep is None else int((~keep).sum())
+    on_sky = None
+    if not options.sky:
+        from etmvs_cli.sky import sky_dir_for
+
+        shutil.rmtree(sky_dir_for(out_ply), ignore_errors=True)  # a run with --sky wrote them
+    else:
+        below_sky = _below_sky(points, workspace, out_ply)
+        on_sky = int((~below_sky).sum())
+        points, colors = points[below_sky], colors[below_sky]
+        normals = None if normals is None else normals[below_sky]
+        keep = below_sky if keep is None else _within(keep, below_sky)
     fused_at = time.perf_counter()
     if options.normals == "open3d":
         viewpoints = cloud.viewpoints if keep is None else cloud.viewpoints[keep]
@@ -344,11 +363,13 @@ def fuse_workspace(
         document = _stats_document(workspace, out_ply, cloud, options, seconds)
         if outside is not None:
             document.update(num_points=len(points), outside_masks=outside)
+        if on_sky is not None:
+            document.update(num_points=len(points), sky_points=on_sky)
         write_text_atomic(stats_path, json.dumps(document, indent=2) + "\n")
     _remove_stale_temporaries(out_ply, stats_path, mask_dir)  # those of a view worker killed in this run
     return FusionResult(ply_path=out_ply, stats_path=stats_path, mask_dir=mask_dir, views=cloud.views,
                         points=points, colors=colors, normals=normals, seconds=seconds,
-                        outside_masks=outside)
+                        outside_masks=outside, sky_points=on_sky)
 
 
 def _inside_masks(cloud: FusedCloud, workspace: str | Path, options: FusionOptions) -> np.ndarray | None:
@@ -365,6 +386,28 @@ def _inside_masks(cloud: FusedCloud, workspace: str | Path, options: FusionOptio
         raise EmptyResultError(f"all {cloud.num_points:,} fused points fall outside the masks of "
                                f"{len(views)} view(s); check that the masks are white on the object")
     return keep
+
+
+def _below_sky(points: np.ndarray, workspace: str | Path, out_ply: Path) -> np.ndarray:
+    """(N,) bool: which of ``points`` (N, 3) no view sees on its sky (:mod:`etmvs_cli.sky`);
+    the sky masks go to ``<stem>_sky/`` beside ``out_ply``. Raises :class:`EmptyResultError`
+    when every point is on some view's sky."""
+    from etmvs_cli.masks import carve
+    from etmvs_cli.sky import sky_dir_for, sky_mask_views, write_sky_masks
+
+    views = sky_mask_views(workspace, points)
+    write_sky_masks(sky_dir_for(out_ply), views)
+    keep = carve(points, list(views.values()))
+    if len(points) and not keep.any():
+        raise EmptyResultError(f"every one of the {len(points):,} fused points lies on the sky of some view")
+    return keep
+
+
+def _within(first: np.ndarray, second: np.ndarray) -> np.ndarray:
+    """Two keep masks, ``second`` over the points ``first`` kept -> one over all of them."""
+    combined = first.copy()
+    combined[np.flatnonzero(first)] = second
+    return combined
 
 
 def _remove_stale_temporaries(out_ply: Path, stats_path: Path | None, mask_dir: Path | None) -> None:
