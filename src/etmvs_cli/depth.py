@@ -27,6 +27,7 @@ from etmvs_cli.backends.runtimes import BACKENDS, GRAPH_BACKENDS, GraphRuntime, 
 from etmvs_cli.device import resolve_device
 from etmvs_cli.diagnostics import diagnose_view, flat_share
 from etmvs_cli.errors import InputError
+from etmvs_cli.geometry.cameras import InputScale
 from etmvs_cli.io.atomic import atomic_path, remove_temporaries
 from etmvs_cli.io.lock import folder_lock
 from etmvs_cli.io.mvsnet import CamFile, write_cam, write_pfm
@@ -66,6 +67,9 @@ class DepthOptions:
     #: None: what the weights' card recommends, else the authors' (:func:`resolve_hypotheses`)
     ndepths: tuple[int, ...] | None = None
     depth_ratios: tuple[float, ...] | None = None
+    #: how photos are enlarged before the network; None: what the weights' card recommends
+    #: (:func:`etmvs_cli.weights.record.checkpoint_input_scale`), else not at all
+    input_scale: InputScale | None = None
     overwrite: bool = False
     adapt_minutes: float = 0.0
     confidence: str = "final"
@@ -163,7 +167,7 @@ def resolve_record(options: DepthOptions, weights: Path) -> tuple[str, Hypothese
     architecture = resolve_architecture(options, weights, content)
     card = card_of(content)
     hypotheses = resolve_hypotheses(options, weights, card, architecture)
-    return architecture, hypotheses, weights_record(weights, hypotheses, card, architecture)
+    return architecture, hypotheses, weights_record(weights, hypotheses, card, architecture, options.input_scale)
 
 
 def _graph_record(options: DepthOptions, weights: Path) -> tuple[str, Hypotheses, dict]:
@@ -179,7 +183,8 @@ def _graph_record(options: DepthOptions, weights: Path) -> tuple[str, Hypotheses
             raise InputError(f"{name} {','.join(f'{v:g}' for v in given)} differs from the graph's "
                              f"{','.join(f'{v:g}' for v in fixed)}, fixed when it was exported "
                              "(export again with etmvs export --ndepths/--depth-ratios)", weights)
-    return "etmvsnet", info.hypotheses, weights_record(weights, info.hypotheses, info.card, "etmvsnet")
+    return "etmvsnet", info.hypotheses, weights_record(weights, info.hypotheses, info.card, "etmvsnet",
+                                                       options.input_scale)
 
 
 def resolve_graph(options: DepthOptions, weights: Path, architecture: str, hypotheses: Hypotheses,
@@ -402,7 +407,8 @@ def _run_depth_locked(
         weights = resolve_weights(options.weights)
         # a malformed card or a checkpoint of the wrong network fails before any output
         architecture, hypotheses, record = resolve_record(options, weights)
-        options = replace(options, arch=architecture, ndepths=hypotheses.ndepths, depth_ratios=hypotheses.depth_ratios)
+        options = replace(options, arch=architecture, ndepths=hypotheses.ndepths, depth_ratios=hypotheses.depth_ratios,
+                          input_scale=InputScale(**record["input_scale"]))
         options = resolve_graph(options, weights, architecture, hypotheses, on_export)
     out_dir.mkdir(parents=True, exist_ok=True)
     with atomic_path(out_dir / "pair.txt") as tmp:
@@ -446,7 +452,7 @@ class _DepthWorker:
         options = self.options
         view_set = self.scene.load_views(
             view, options.num_views, options.max_width, options.max_height, NUM_PLANES, options.interval_scale,
-            input_layout(options.arch),
+            input_layout(options.arch), options.input_scale or InputScale(),
         )
         depth, confidence, flat = predict_with_flatness(self.model, view_set, self.device, options.confidence)
         keep = apply_mask(depth, confidence, self.masks[view]) if view in self.masks else None

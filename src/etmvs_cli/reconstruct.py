@@ -36,6 +36,7 @@ from pathlib import Path
 
 from etmvs_cli.diagnostics import depth_range_notes, describe_flat_views, flat_views, low_keep_notes
 from etmvs_cli.errors import InputError
+from etmvs_cli.geometry.cameras import InputScale
 from etmvs_cli.io.atomic import write_text_atomic
 from etmvs_cli.io.lock import folder_lock
 from etmvs_cli.poses.options import SfmOptions
@@ -62,6 +63,8 @@ class DepthStageOptions:
     #: None: the weights' card decides (:func:`etmvs_cli.depth.resolve_hypotheses`)
     ndepths: tuple[int, ...] | None = None
     depth_ratios: tuple[float, ...] | None = None
+    #: None: the weights' card decides (:class:`etmvs_cli.depth.DepthOptions`)
+    input_scale: InputScale | None = None
     #: the network: auto (what the checkpoint holds), etmvsnet, casmvsnet or casmvsnet+et
     arch: str = "auto"
     #: what runs the network: torch, onnxruntime, openvino or auto (maps equal within rounding,
@@ -75,7 +78,8 @@ class DepthStageOptions:
                  if value is not None}
         return {"weights": weights, "num_views": self.num_views, "max_width": self.max_width,
                 "max_height": self.max_height, **({"adapt_minutes": self.adapt_minutes} if self.adapt_minutes else {}),
-                **({"arch": self.arch} if self.arch != "auto" else {}), **given}
+                **({"arch": self.arch} if self.arch != "auto" else {}), **given,
+                **({"input_scale": self.input_scale.factor} if self.input_scale is not None else {})}
 
 
 @dataclass
@@ -392,7 +396,7 @@ def _run_depth(run: _Run) -> dict:
     options = DepthOptions(weights=opts.weights, num_views=opts.num_views, max_width=opts.max_width,
                            max_height=opts.max_height, device=opts.device, overwrite=run.overwrite_depth,
                            adapt_minutes=opts.adapt_minutes, ndepths=opts.ndepths, depth_ratios=opts.depth_ratios,
-                           arch=opts.arch, backend=opts.backend, cluster=opts.cluster)
+                           input_scale=opts.input_scale, arch=opts.arch, backend=opts.backend, cluster=opts.cluster)
     state = {"done": 0, "total": None}
 
     def on_start(total: int) -> None:

@@ -18,6 +18,7 @@ from etmvs_cli.errors import InputError
 from etmvs_cli.geometry.cameras import (
     ETMVSNET_LAYOUT,
     InputLayout,
+    InputScale,
     camera_centre,
     depth_range,
     resized_shape,
@@ -124,9 +125,12 @@ class Scene:
         num_planes: int = 192,
         interval_scale: float = 1.06,
         layout: InputLayout = ETMVSNET_LAYOUT,
+        scale: InputScale = InputScale(),
     ) -> ViewSet:
         """Read ``ref`` and its sources and build the network input (DTU test preset by default)
-        for a network of ``layout`` (its size multiple and stages)."""
+        for a network of ``layout`` (its size multiple and stages), the images enlarged as
+        ``scale`` says for the reference's size and the number of views, where the maximum size
+        allows (:func:`resized_shape`)."""
         if ref not in self.pairs:
             raise InputError(f"view {ref} is not in pair.txt", self.root / "pair.txt")
         view_ids = [ref, *self.source_views(ref, num_views)]
@@ -145,7 +149,8 @@ class Scene:
             cam = self.cams[view]
             height, width = image.shape[:2]
             if target is None:
-                target = resized_shape(height, width, max_height, max_width, layout.size_multiple)
+                target = resized_shape(height, width, max_height, max_width, layout.size_multiple,
+                                       scale.enlargement(height, width, len(view_ids)))
                 if min(target) < 64:
                     raise InputError(
                         f"image of {width} x {height} shrinks below 64 pixels with --max-width {max_width}"

@@ -22,7 +22,8 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
-from etmvs_cli.errors import EtmvsError
+from etmvs_cli.errors import EtmvsError, InputError
+from etmvs_cli.geometry.cameras import InputScale
 
 console = Console(stderr=True, highlight=False, soft_wrap=True)
 F = TypeVar("F", bound=Callable)
@@ -138,6 +139,26 @@ ARCH_OPT = typer.Option(
     "auto", "--arch",
     help="The network the weights are for: auto (what the checkpoint holds), etmvsnet, casmvsnet (CasMVSNet, "
          "Gu et al. 2020, the authors' checkpoints load) or casmvsnet+et (CasMVSNet with the Epipolar Transformer).")
+INPUT_SCALE_OPT = typer.Option(
+    "auto", "--input-scale",
+    help="How much each photo is enlarged before the network (always within --max-width and --max-height): "
+         "auto (what the weights' card recommends; the bundled weights: in 2-view estimates, photos with a long "
+         "side under 1,024 pixels to 1,024, at most twice; see docs/benchmarks.md), or a factor such as 2 or 0.5.")
+
+
+def parse_input_scale(given: str) -> InputScale | None:
+    """``--input-scale``: ``None`` for ``auto`` (the weights' card decides), else a fixed factor."""
+    if given.strip().lower() == "auto":
+        return None
+    try:
+        factor = float(given)
+    except ValueError:
+        raise InputError(f"--input-scale must be auto or a number, got {given!r}") from None
+    if not 0.1 <= factor <= 4.0:
+        raise InputError(f"--input-scale must be from 0.1 to 4, got {given}")
+    return InputScale(factor)
+
+
 NDEPTHS_OPT = typer.Option(
     None, "--ndepths",
     help="Depth hypotheses per cascade stage, coarsest first. Default: what the weights' card recommends "

@@ -34,14 +34,37 @@ ETMVSNET_LAYOUT = InputLayout(SIZE_BASE, STAGE_SCALES)
 CASMVSNET_LAYOUT = InputLayout(32, (0.25, 0.5, 1.0))
 
 
+@dataclass(frozen=True)
+class InputScale:
+    """How much a photo is enlarged before the network (always within the maximum input size):
+    by ``factor``, or, with ``long_side``, by what brings its longer side to ``long_side``
+    pixels, at most ``factor`` and never below 1; with ``max_views``, only in estimates of that
+    many views or fewer. Small photos starve the cascade's first stage, which works on an eighth
+    of the input: a 450-pixel photo gives it 56 pixels."""
+
+    factor: float = 1.0
+    long_side: int | None = None
+    max_views: int | None = None
+
+    def enlargement(self, height: int, width: int, views: int = 2) -> float:
+        """The factor for a reference photo of ``height x width`` in an estimate of ``views`` views."""
+        if self.max_views is not None and views > self.max_views:
+            return 1.0
+        if self.long_side is None:
+            return self.factor
+        return min(self.factor, max(1.0, self.long_side / max(height, width)))
+
+
 def resized_shape(height: int, width: int, max_height: int, max_width: int,
-                  base: int = SIZE_BASE) -> tuple[int, int]:
+                  base: int = SIZE_BASE, enlarge: float = 1.0) -> tuple[int, int]:
     """The network input size ``(new_h, new_w)`` for an image of ``(height, width)``.
 
     Scale to fit ``max_height x max_width`` (height first, then width if still too wide), then
     round both sides down to a multiple of ``base`` (64 for ET-MVSNet, 32 for CasMVSNet), as the
-    reference test loaders do.
+    reference test loaders do. ``enlarge`` > 1 first enlarges the image by that factor (still
+    within the maximum): a small photo then gives the cascade's coarse stage more pixels.
     """
+    height, width = height * enlarge, width * enlarge
     if height > max_height or width > max_width:
         scale = max_height / height
         if scale * width > max_width:

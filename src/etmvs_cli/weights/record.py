@@ -1,6 +1,6 @@
 """Which weights made a depth workspace, and the settings their card recommends.
 
-A card (the ``"etmvs"`` entry of a checkpoint we export) may recommend three things:
+A card (the ``"etmvs"`` entry of a checkpoint we export) may recommend four things:
 
 - ``"hypotheses"``: ``{"ndepths": [4 ints], "depth_ratios": [4 numbers]}``, the depth
   hypotheses per cascade stage the weights were measured with; ``etmvs depth`` runs them when
@@ -12,7 +12,12 @@ A card (the ``"etmvs"`` entry of a checkpoint we export) may recommend three thi
 - ``"fusion_rule"``: the dynamic check's levels, ``{"first_level", "pixel_step",
   "relative_step", "keep_reference_above"}`` (:class:`etmvs_cli.fusion.dynamic.DynamicCheck`),
   chosen on held-out scenes with exact depth (:mod:`etmvs_cli.fusion.calibration`); fusion
-  uses it in place of the DTU levels unless told otherwise.
+  uses it in place of the DTU levels unless told otherwise;
+- ``"input_scale"``: ``{"long_side": int, "at_most": number, "max_views": int or null}``:
+  photos whose longer side is shorter than ``long_side`` pixels are enlarged to it before the
+  network, by at most ``at_most``, in estimates of at most ``max_views`` views
+  (:class:`etmvs_cli.geometry.cameras.InputScale`); ``etmvs depth`` does so unless
+  ``--input-scale`` is given; weights without one see the photos at their size.
 
 ``etmvs depth`` writes ``weights.json`` beside its depth maps: the checkpoint, the name on its
 card, the hypotheses the maps were made with and the recommended fusion threshold and rule.
@@ -21,10 +26,11 @@ card, the hypotheses the maps were made with and the recommended fusion threshol
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from etmvs_cli.errors import CheckpointError, InputError
+from etmvs_cli.geometry.cameras import InputScale
 from etmvs_cli.io.atomic import write_text_atomic
 from etmvs_cli.model import casmvsnet
 from etmvs_cli.model.etmvsnet import AUTHORS_DEPTH_RATIOS, AUTHORS_NDEPTHS, NUM_STAGES
@@ -128,6 +134,23 @@ def checkpoint_hypotheses(card: dict | None, origin: str | Path = "checkpoint",
     return Hypotheses(ndepths, ratios)
 
 
+def checkpoint_input_scale(card: dict | None, origin: str | Path = "checkpoint") -> InputScale | None:
+    """How a weights card recommends enlarging small photos, or ``None`` when it says nothing;
+    :class:`CheckpointError` naming ``origin`` when the entry is malformed."""
+    entry = (card or {}).get("input_scale")
+    if entry is None:
+        return None
+    try:
+        long_side, at_most = int(entry["long_side"]), float(entry["at_most"])
+        max_views = None if entry.get("max_views") is None else int(entry["max_views"])
+    except (TypeError, KeyError, ValueError, AttributeError) as exc:
+        raise CheckpointError(f"{origin}: the card's input_scale is not {{long_side: int, at_most: number, "
+                              f"max_views: int or null}}: {entry!r}") from exc
+    if long_side < 64 or not 1.0 <= at_most <= 4.0 or (max_views is not None and max_views < 2):
+        raise CheckpointError(f"{origin}: the card's input_scale is out of range: {entry!r}")
+    return InputScale(at_most, long_side, max_views)
+
+
 def recommended_hypotheses(checkpoint: str | Path, architecture: str = "etmvsnet") -> Hypotheses:
     """What ``checkpoint`` (of ``architecture``) is run with by default: its card's hypotheses,
     else the authors'."""
@@ -149,16 +172,17 @@ def card_of(content) -> dict:
 
 
 def weights_record(checkpoint: str | Path, hypotheses: Hypotheses | None = None, card: dict | None = None,
-                   architecture: str = "etmvsnet") -> dict:
+                   architecture: str = "etmvsnet", input_scale: InputScale | None = None) -> dict:
     """What ``weights.json`` says of depth maps made by ``checkpoint``: the file, its card's
-    name, the network's ``architecture``, the ``hypotheses`` they were made with (default: what
-    the card recommends) and its recommended fusion threshold and rule (``null`` when the card
-    has none). ``card``: the checkpoint's card when already read. :class:`CheckpointError` when
+    name, the network's ``architecture``, the ``hypotheses`` and ``input_scale`` they were made
+    with (default: what the card recommends) and its recommended fusion threshold and rule
+    (``null`` when the card has none). ``card``: the checkpoint's card when already read. :class:`CheckpointError` when
     the card is malformed, so a run can fail before any output."""
     card = read_card(checkpoint) if card is None else card
     hypotheses = hypotheses or checkpoint_hypotheses(card, checkpoint, architecture) or Hypotheses.authors(architecture)
+    scale = input_scale or checkpoint_input_scale(card, checkpoint) or InputScale()
     return {"weights": str(checkpoint), "name": card.get("name"), "architecture": architecture,
-            "hypotheses": hypotheses.record(),
+            "hypotheses": hypotheses.record(), "input_scale": asdict(scale),
             "fusion_conf": checkpoint_fusion_conf(card), "fusion_rule": checkpoint_fusion_rule(card, checkpoint)}
 
 
