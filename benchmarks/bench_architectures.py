@@ -31,16 +31,14 @@ import tempfile
 import time
 from pathlib import Path
 
-import cv2
-import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_weights import plane_sweep_zncc  # noqa: E402
+from bench_real import RealSet, Setting, score  # noqa: E402
 
-from etmvs_cli.depth import DepthOptions, input_layout, load_model, predict, resolve_architecture  # noqa: E402
-from etmvs_cli.evaluation.depth_metrics import depth_error_metrics  # noqa: E402
+from etmvs_cli.depth import DepthOptions, input_layout, predict, resolve_architecture  # noqa: E402
+from etmvs_cli.geometry.cameras import InputScale  # noqa: E402
 from etmvs_cli.io.middlebury_stereo import write_pair_scene  # noqa: E402
 from etmvs_cli.model.networks import ARCHITECTURES, DISPLAY_NAMES, build_network  # noqa: E402
 from etmvs_cli.scene import Scene  # noqa: E402
@@ -63,42 +61,20 @@ def in_child(function, *args):
 
 def score_method(scene_dir: Path, weights: Path | None, num_views: int, max_size: tuple[int, int], threads: int):
     """``(name, metrics, seconds per view, peak RSS MiB)`` of one checkpoint, or the plane sweep
-    for ``weights`` None, on every view of the scene that has ``depth_gt/``."""
+    for ``weights`` None, on every view of the scene that has ``depth_gt/``, at the network's
+    default input (photos at their size) and hypotheses (:func:`bench_real.score`)."""
     torch.set_num_threads(threads)
     scene = Scene(scene_dir)
-    device = torch.device("cpu")
-    if weights is not None:
-        options = DepthOptions(weights=weights, num_views=num_views, max_height=max_size[0], max_width=max_size[1])
-        architecture = resolve_architecture(options, weights)
-        model = load_model(options, device)
-        name = f"{DISPLAY_NAMES[architecture]} ({weights.parent.name}/{weights.name})"
-        layout = input_layout(architecture)
-    else:
-        name, layout = "plane sweep (ZNCC 7x7)", input_layout("etmvsnet")
-    totals = {"pixels": 0, "within_1pct": 0.0, "within_2pct": 0.0, "rel_error": 0.0}
-    seconds = 0.0
     views = [v for v in scene.view_ids if (scene_dir / "depth_gt" / f"{v:08d}.npy").is_file()]
-    for view in views:
-        view_set = scene.load_views(view, num_views, max_size[1], max_size[0], 192, 1.06, layout)
-        started = time.perf_counter()
-        if weights is not None:
-            depth, _ = predict(model, view_set, device)
-        else:
-            full = torch.from_numpy(view_set.proj_matrices[-1])
-            depth = plane_sweep_zncc(torch.from_numpy(view_set.images), full, view_set.depth_min,
-                                     view_set.depth_max).numpy()
-        seconds += time.perf_counter() - started
-        truth = np.load(scene_dir / "depth_gt" / f"{view:08d}.npy").astype(np.float32)
-        truth = cv2.resize(truth, (depth.shape[1], depth.shape[0]), interpolation=cv2.INTER_NEAREST)
-        metrics = depth_error_metrics(torch.from_numpy(np.ascontiguousarray(depth)), torch.from_numpy(truth),
-                                      torch.from_numpy(truth > 0))
-        count = metrics["valid_pixels"]
-        totals["pixels"] += count
-        for key in ("within_1pct", "within_2pct", "rel_error"):
-            totals[key] += metrics[key] * count
-    for key in ("within_1pct", "within_2pct", "rel_error"):
-        totals[key] /= max(totals["pixels"], 1)
-    return name, totals, seconds / max(len(views), 1), peak_rss_mib()
+    real = RealSet(scene_dir.name, scene_dir, num_views, {view: False for view in views})
+    if weights is not None:
+        architecture = resolve_architecture(DepthOptions(weights=weights), weights)
+        name = f"{DISPLAY_NAMES[architecture]} ({weights.parent.name}/{weights.name})"
+        result = score(real, "network", weights, Setting("card@1", None, None, InputScale()), max_size)
+    else:
+        name = "plane sweep (ZNCC 7x7)"
+        result = score(real, "zncc", None, None, max_size)
+    return name, result["splits"]["measure"], result["seconds_per_view"], peak_rss_mib()
 
 
 def time_forward(architecture: str, size: tuple[int, int], num_views: int, threads: int, passes: int):
