@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 
 from etmvs_cli.io.ply import read_ply
-from etmvs_cli.masks import carve
+from etmvs_cli.masks import carve, seen_pixels
 from etmvs_cli.sky import sky_mask_views
 
 
@@ -78,13 +78,7 @@ def _picture(depth_dir: Path, ref: int, sky: np.ndarray, points: np.ndarray, kep
     for selection in (np.ones(len(points), bool), kept):
         panel = image.copy()
         panel[sky] = (0.6 * panel[sky] + 0.4 * np.array([255, 160, 60])).astype(np.uint8)
-        camera = points[selection] @ cam.extrinsic[:3, :3].T + cam.extrinsic[:3, 3]
-        front = camera[:, 2] > 0
-        pixel = camera[front] @ cam.intrinsic.T
-        col = np.floor(pixel[:, 0] / pixel[:, 2] + 0.5).astype(np.int64)
-        row = np.floor(pixel[:, 1] / pixel[:, 2] + 0.5).astype(np.int64)
-        inside = (col >= 0) & (col < image.shape[1]) & (row >= 0) & (row < image.shape[0])
-        col, row = col[inside], row[inside]
+        _, row, col = seen_pixels(points[selection], cam.intrinsic, cam.extrinsic, *sky.shape)
         hit = sky[row, col]
         panel[row[hit], col[hit]] = (0, 0, 255)
         panels.append(panel)

@@ -154,6 +154,27 @@ class MaskedView:
     pixel_centre: float = 0.0
 
 
+def seen_pixels(points: np.ndarray, intrinsic: np.ndarray, extrinsic: np.ndarray, height: int, width: int,
+                pixel_centre: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where a camera (``intrinsic`` (3, 3), ``extrinsic`` (4, 4) world-to-camera, pixel 0's
+    centre at ``pixel_centre``, see :class:`MaskedView`) sees ``points`` (N, 3): the indices of
+    those in front of it and inside its ``height x width`` image, and their pixels' rows and
+    columns, (M,) int64 each."""
+    projection = intrinsic @ extrinsic[:3, :3]
+    offset = intrinsic @ extrinsic[:3, 3]
+    image = points @ projection.T + offset
+    depth = image[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = image[:, 0] / depth
+        v = image[:, 1] / depth
+    if pixel_centre:
+        col, row = np.floor(u), np.floor(v)
+    else:
+        col, row = np.floor(u + 0.5), np.floor(v + 0.5)
+    index = np.flatnonzero((depth > 0) & (col >= 0) & (col < width) & (row >= 0) & (row < height))
+    return index, row[index].astype(np.int64), col[index].astype(np.int64)
+
+
 def carve(points: np.ndarray, views: Sequence[MaskedView], chunk: int = 1_000_000) -> np.ndarray:
     """(N,) bool: which of ``points`` (N, 3) no view has masked.
 
@@ -164,23 +185,10 @@ def carve(points: np.ndarray, views: Sequence[MaskedView], chunk: int = 1_000_00
     kept = np.ones(len(points), dtype=bool)
     for view in views:
         height, width = view.keep.shape
-        rotation, translation = view.extrinsic[:3, :3], view.extrinsic[:3, 3]
-        projection = view.intrinsic @ rotation
-        offset = view.intrinsic @ translation
         for start in range(0, len(points), chunk):
-            block = points[start:start + chunk]
-            image = block @ projection.T + offset
-            depth = image[:, 2]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                u = image[:, 0] / depth
-                v = image[:, 1] / depth
-            if view.pixel_centre:
-                col, row = np.floor(u), np.floor(v)
-            else:
-                col, row = np.floor(u + 0.5), np.floor(v + 0.5)
-            seen = (depth > 0) & (col >= 0) & (col < width) & (row >= 0) & (row < height)
-            index = np.flatnonzero(seen)
-            masked = ~view.keep[row[index].astype(np.int64), col[index].astype(np.int64)]
+            index, row, col = seen_pixels(points[start:start + chunk], view.intrinsic, view.extrinsic, height, width,
+                                          view.pixel_centre)
+            masked = ~view.keep[row, col]
             kept[start + index[masked]] = False
     return kept
 

@@ -35,7 +35,7 @@ import cv2
 import numpy as np
 
 from etmvs_cli.errors import InputError
-from etmvs_cli.masks import MaskedView, load_mask, write_mask
+from etmvs_cli.masks import MaskedView, load_mask, seen_pixels, write_mask
 
 BLUR_SIGMA = 1.5
 MAX_GRADIENT = 2.5
@@ -74,17 +74,17 @@ def leave_out_surfaces(sky: np.ndarray, intrinsic: np.ndarray, extrinsic: np.nda
     """``sky`` (H, W) bool of a view (``intrinsic`` (3, 3), ``extrinsic`` (4, 4) world-to-camera,
     pixel centres at integers) without its regions that the fused ``points`` (N, 3) cover like
     a surface (step 4 of the module's docstring)."""
+    _, row, column = seen_pixels(points, intrinsic, extrinsic, *sky.shape)
+    return _without_surfaces(sky, row, column)
+
+
+def _without_surfaces(sky: np.ndarray, row: np.ndarray, column: np.ndarray) -> np.ndarray:
+    """:func:`leave_out_surfaces` from the pixels (``row``, ``column``, (M,) int64) the points
+    land on."""
     count, labels = cv2.connectedComponents(sky.astype(np.uint8), connectivity=8)
     if count < 2:
         return sky
-    height, width = sky.shape
-    camera = points @ extrinsic[:3, :3].T + extrinsic[:3, 3]
-    camera = camera[camera[:, 2] > 0]
-    pixel = camera @ intrinsic.T
-    column = np.floor(pixel[:, 0] / pixel[:, 2] + 0.5)
-    row = np.floor(pixel[:, 1] / pixel[:, 2] + 0.5)
-    inside = (column >= 0) & (column < width) & (row >= 0) & (row < height)
-    hits = np.bincount(labels[row[inside].astype(np.int64), column[inside].astype(np.int64)], minlength=count)
+    hits = np.bincount(labels[row, column], minlength=count)
     area = np.bincount(labels.ravel(), minlength=count)
     density = hits / np.maximum(area, 1)
     surface = np.flatnonzero(density[1:] > SURFACE_DENSITY * density[0]) + 1
@@ -97,10 +97,37 @@ def sky_mask_views(depth_dir: str | Path, points: np.ndarray | None = None) -> d
     the sky, at the depth map's size, ready for :func:`etmvs_cli.masks.carve`; with the fused
     ``points`` (N, 3), regions they cover like a surface are not sky. Views without sky are
     left out."""
+    views = {}
+    for ref, sky, cam in _view_skies(depth_dir):
+        if points is not None:
+            sky = leave_out_surfaces(sky, cam.intrinsic, cam.extrinsic, points)
+        if sky.any():
+            views[ref] = MaskedView(cam.intrinsic, cam.extrinsic, ~sky)
+    return views
+
+
+def carve_sky(points: np.ndarray, depth_dir: str | Path) -> tuple[np.ndarray, dict[int, MaskedView]]:
+    """(N,) bool, which of ``points`` (N, 3) no view sees on its sky, and the views' skies
+    (:func:`sky_mask_views` with these points); each view projects the points once, for the
+    density check and the carving both."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    kept = np.ones(len(points), dtype=bool)
+    views = {}
+    for ref, sky, cam in _view_skies(depth_dir):
+        index, row, column = seen_pixels(points, cam.intrinsic, cam.extrinsic, *sky.shape)
+        sky = _without_surfaces(sky, row, column)
+        if sky.any():
+            views[ref] = MaskedView(cam.intrinsic, cam.extrinsic, ~sky)
+            kept[index[sky[row, column]]] = False
+    return kept, views
+
+
+def _view_skies(depth_dir: str | Path):
+    """``(ref, sky (H, W) bool at the depth map's size, cam)`` for each view of ``pair.txt``
+    whose image has sky (:func:`sky_mask`)."""
     from etmvs_cli.io.mvsnet import read_cam, read_pair, read_pfm
 
     depth_dir = Path(depth_dir)
-    views = {}
     for entry in read_pair(depth_dir / "pair.txt"):
         name = f"{entry.ref:08d}"
         found = sorted((depth_dir / "images").glob(name + ".*"))
@@ -113,14 +140,8 @@ def sky_mask_views(depth_dir: str | Path, points: np.ndarray | None = None) -> d
         if image.shape[:2] != (height, width):
             image = cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA)
         sky = sky_mask(image)
-        if not sky.any():
-            continue
-        cam = read_cam(depth_dir / "cams" / f"{name}_cam.txt", dtype=np.float64)
-        if points is not None:
-            sky = leave_out_surfaces(sky, cam.intrinsic, cam.extrinsic, points)
         if sky.any():
-            views[entry.ref] = MaskedView(cam.intrinsic, cam.extrinsic, ~sky)
-    return views
+            yield entry.ref, sky, read_cam(depth_dir / "cams" / f"{name}_cam.txt", dtype=np.float64)
 
 
 def sky_dir_for(ply_path: str | Path) -> Path:

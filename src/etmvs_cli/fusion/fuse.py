@@ -334,10 +334,6 @@ def fuse_workspace(
     if cloud.num_points == 0:
         raise EmptyResultError(explain_empty(cloud.views, options))
     keep = _inside_masks(cloud, workspace, options)
-    points, colors, normals = cloud.points, cloud.colors, cloud.normals
-    if keep is not None:
-        points, colors = points[keep], colors[keep]
-        normals = None if normals is None else normals[keep]
     outside = None if keep is None else int((~keep).sum())
     on_sky = None
     if not options.sky:
@@ -345,11 +341,13 @@ def fuse_workspace(
 
         shutil.rmtree(sky_dir_for(out_ply), ignore_errors=True)  # a run with --sky wrote them
     else:
-        below_sky = _below_sky(points, workspace, out_ply)
+        below_sky = _below_sky(cloud.points if keep is None else cloud.points[keep], workspace, out_ply)
         on_sky = int((~below_sky).sum())
-        points, colors = points[below_sky], colors[below_sky]
-        normals = None if normals is None else normals[below_sky]
         keep = below_sky if keep is None else _within(keep, below_sky)
+    points, colors, normals = cloud.points, cloud.colors, cloud.normals
+    if keep is not None:
+        points, colors = points[keep], colors[keep]
+        normals = None if normals is None else normals[keep]
     fused_at = time.perf_counter()
     if options.normals == "open3d":
         viewpoints = cloud.viewpoints if keep is None else cloud.viewpoints[keep]
@@ -392,12 +390,10 @@ def _below_sky(points: np.ndarray, workspace: str | Path, out_ply: Path) -> np.n
     """(N,) bool: which of ``points`` (N, 3) no view sees on its sky (:mod:`etmvs_cli.sky`);
     the sky masks go to ``<stem>_sky/`` beside ``out_ply``. Raises :class:`EmptyResultError`
     when every point is on some view's sky."""
-    from etmvs_cli.masks import carve
-    from etmvs_cli.sky import sky_dir_for, sky_mask_views, write_sky_masks
+    from etmvs_cli.sky import carve_sky, sky_dir_for, write_sky_masks
 
-    views = sky_mask_views(workspace, points)
+    keep, views = carve_sky(points, workspace)
     write_sky_masks(sky_dir_for(out_ply), views)
-    keep = carve(points, list(views.values()))
     if len(points) and not keep.any():
         raise EmptyResultError(f"every one of the {len(points):,} fused points lies on the sky of some view")
     return keep
