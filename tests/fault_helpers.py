@@ -61,6 +61,12 @@ def read_any(path: Path) -> None:
     elif suffix == ".jsonl":
         for line in path.read_text().splitlines():
             json.loads(line)
+    elif suffix == ".npy":
+        np.load(path)
+    elif suffix in (".las", ".laz"):
+        import laspy
+
+        laspy.read(path)
     elif suffix == ".npz":
         with np.load(path) as data:
             [data[k] for k in data.files]

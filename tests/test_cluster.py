@@ -9,6 +9,7 @@ short.
 from __future__ import annotations
 
 import importlib.util
+import json
 import os
 import shutil
 import signal
@@ -238,6 +239,38 @@ def test_a_killed_worker_costs_only_its_views(ray_head, scene, reference, tmp_pa
     assert result.exit_code == 0, result.output
     assert killed and killed["views_done"] < NUM_VIEWS, killed  # the worker died mid-run
     _assert_same_files(out, reference / "depth")
+
+
+@pytest.mark.slow
+def test_tiled_fusion_on_the_cluster_survives_a_killed_tile_worker(ray_head, reference, tmp_path):
+    address, head = ray_head
+    tiled = ["--tile-points", "3000", "--merge", "always"]
+    with intra_op_threads(1):
+        result = run_cli("fuse", reference / "depth", "--out", tmp_path / "one.ply", *tiled, "--workers", "1")
+    assert result.exit_code == 0, result.output
+    folder, killed = tmp_path / "cluster_tiles", {}
+
+    def kill_a_worker_after_the_first_tile() -> None:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            workers = _view_workers(head.pid)
+            if list(folder.glob("tile_*.json")) and workers:
+                killed["complete"] = json.loads((folder / "index.json").read_text())["complete"]
+                workers[0].send_signal(signal.SIGKILL)
+                return
+            time.sleep(0.02)
+
+    killer = threading.Thread(target=kill_a_worker_after_the_first_tile)
+    killer.start()
+    result = run_cli("fuse", reference / "depth", "--out", tmp_path / "cluster.ply", *tiled, "--cluster", "ray",
+                     "--ray-address", address, *WORKER_ARGS)
+    killer.join()
+    assert result.exit_code == 0, result.output
+    assert killed == {"complete": False}  # a tile worker died in the tiles pass
+    one, cluster = _files(tmp_path / "one_tiles"), _files(folder)
+    assert sorted(one) == sorted(cluster) and len(one) > 10
+    assert [name for name in one if one[name] != cluster[name]] == ["index.json"]  # which names the merged cloud
+    assert (tmp_path / "cluster.ply").read_bytes() == (tmp_path / "one.ply").read_bytes()
 
 
 @pytest.mark.slow

@@ -127,6 +127,34 @@ def test_fuse_killed_anywhere(straight_depth, tmp_path):
     _same_files(tmp_path / "straight_masks", tmp_path / "killed_masks", _relative_files(tmp_path / "straight_masks"))
 
 
+def test_tiled_fuse_killed_anywhere(straight_depth, tmp_path):
+    rng = random.Random(SEED)
+    depth = Path(shutil.copytree(straight_depth[0], tmp_path / "depth"))
+    args = lambda cloud: ["fuse", depth, "--out", cloud, "--device", "cpu", "--conf", "0.3",  # noqa: E731
+                          "--tile-points", 2000]
+    seconds = _timed(*args(tmp_path / "straight.ply"))
+    straight = tmp_path / "straight_tiles"
+    assert len(list(straight.glob("tile_*.ply"))) >= 4
+    cloud = tmp_path / "killed.ply"
+    # writes (one worker): the plan's index, then each view's part and its record, then each tile
+    # and its record; a rerun writes only what is missing
+    _kill_during_write(args(cloud), write=4)  # view 1's part, half written
+    check_left_behind(tmp_path)
+    _kill_during_write(args(cloud), write=3)  # view 1 done again, then view 2's part, half written
+    check_left_behind(tmp_path)
+    _kill_during_write(args(cloud), write=5)  # view 2 done again, tile 0, then tile 1, half written
+    check_left_behind(tmp_path)
+    _kill_at_random(args(cloud), seconds, rng)
+    check_left_behind(tmp_path)
+    result = run_etmvs(*args(cloud))
+    assert result.returncode == 0, result.stdout
+    assert check_left_behind(tmp_path) == []
+    killed = tmp_path / "killed_tiles"
+    assert _relative_files(killed) == _relative_files(straight)
+    _same_files(straight, killed, [name for name in _relative_files(straight) if name != "index.json"])
+    assert cloud.read_bytes() == (tmp_path / "straight.ply").read_bytes()
+
+
 def test_reconstruct_killed_anywhere(scene, checkpoint, tmp_path):
     rng = random.Random(SEED)
     imported = tmp_path / "imported"

@@ -21,6 +21,7 @@ from etmvs_cli.errors import InputError
 
 if TYPE_CHECKING:  # the fusion stack (torch, open3d) is imported when the command runs
     from etmvs_cli.fusion import FusionOptions, FusionResult
+    from etmvs_cli.fusion.tiled import TiledResult, TileOptions
 
 
 @app.command("fuse")
@@ -29,7 +30,10 @@ def fuse(
     workspace: Annotated[Path, typer.Argument(
         help="Folder in the test-output layout (cams/, images/, depth_est/, confidence/, pair.txt), "
              "as `etmvs depth` writes it.")],
-    out: Annotated[Path, typer.Option("--out", "-o", help="Point cloud to write (binary PLY).")],
+    out: Annotated[Path, typer.Option(
+        "--out", "-o", help="Point cloud to write: .ply (binary PLY), .las or .laz (LAS 1.4, normals as extra "
+                            "dimensions; needs pip install \"etmvs[las]\"). With --tile-points, the name of the "
+                            "merged cloud; the tiles go to <out stem>_tiles/.")],
     method: Annotated[str, typer.Option(
         "--method", help="dynamic: dynamic-check fusion (the published DTU numbers); "
                          "pcd: fixed thresholds (see --min-views).")] = "dynamic",
@@ -81,6 +85,18 @@ def fuse(
                       "not warm region at the top of its image (WORKSPACE/images/) that the fused points leave "
                       "empty. The masks used go to <out stem>_sky/. Off here, as in the published fusion; "
                       "etmvs reconstruct does it by default.")] = False,
+    voxel: Annotated[float, typer.Option(
+        "--voxel", help="Merge the fused points in each cube of this edge (scene units) into one, their mean "
+                        "position, colour and normal (0: keep every point). Evens out the density where many "
+                        "views overlap and shrinks large clouds.")] = 0.0,
+    tile_points: Annotated[int, typer.Option(
+        "--tile-points", help="Fuse in spatial tiles of at most about this many points each (0: no tiles). "
+                              "The fusing process then holds one tile, not the whole cloud: for thousands of "
+                              "photos. The tiles (one cloud file each, in --out's format) and their index.json "
+                              "go to <out stem>_tiles/; a rerun resumes. Same points as without tiles.")] = 0,
+    merge: Annotated[str, typer.Option(
+        "--merge", help="With --tile-points, also write the tiles as one cloud at --out: always, never, or "
+                        "auto (where it holds at most 50 million points).")] = "auto",
     cluster: str = CLUSTER_OPT,
     ray_address: Optional[str] = RAY_ADDRESS_OPT,
     ray_actors: int = RAY_ACTORS_OPT,
@@ -92,8 +108,13 @@ def fuse(
     from etmvs_cli.fusion.fuse import preset_settings
     from etmvs_cli.fusion.mesh import MESH_SUFFIXES, MeshOptions, mesh_point_cloud
 
-    if out.suffix.lower() != ".ply":
-        raise InputError("the point cloud is written as PLY; give --out a .ply name", out)
+    from etmvs_cli.io.clouds import check_cloud_path
+
+    check_cloud_path(out)
+    if tile_points < 0:
+        raise InputError(f"--tile-points must be 0 (no tiles) or positive, got {tile_points}")
+    if mesh is not None and tile_points:
+        raise InputError("--mesh is not available with --tile-points yet; fuse without tiles to mesh")
     if mesh is not None and mesh.suffix.lower() not in MESH_SUFFIXES:
         raise InputError(f"mesh format must be one of {', '.join(MESH_SUFFIXES)}", mesh)
     if mesh is not None and normals == "none":
@@ -105,9 +126,16 @@ def fuse(
     given = {"conf": conf} if conf is not None else {}
     options = FusionOptions(**{**settings, "method": method, **given}, views=parse_int_list(views, "--views"),
                             device=device, min_views=min_views, max_reproj_px=max_reproj_px,
-                            max_rel_depth=max_rel_depth, normals=normals, save_masks=save_masks, masks=masks, sky=sky, workers=workers,
+                            max_rel_depth=max_rel_depth, normals=normals, save_masks=save_masks, masks=masks, sky=sky, workers=workers, voxel=voxel,
                             cluster=cluster_options(cluster, ray_address, ray_actors, ray_cpus))
     options.validate()
+    if tile_points:
+        from etmvs_cli.fusion.tiled import TileOptions
+
+        tile_options = TileOptions(points_per_tile=tile_points, merge=merge)
+        tile_options.validate()
+        _report_tiled(_fuse_tiled_with_progress(workspace, out, options, tile_options))
+        return
 
     result = _fuse_with_progress(workspace, out, options)
     console.print(f"[green]wrote[/] {result.ply_path} ({result.num_points:,} points from {len(result.views)} views, "
@@ -156,4 +184,42 @@ def _fuse_with_progress(workspace: Path, out: Path, options: FusionOptions) -> F
             return fuse_workspace(workspace, out, options, progress=on_view)
         except BaseException:
             bar.live.transient = True  # on failure leave only the error line behind
+            raise
+
+
+def _report_tiled(result: "TiledResult") -> None:
+    tiles = sum(1 for count in result.tile_points if count)
+    console.print(f"[green]wrote[/] {tiles} tiles to {result.tiles_dir} ({result.num_points:,} points from "
+                  f"{len(result.views)} views, {result.seconds['total']:.1f} s); index in {result.index_path}")
+    if result.merged is not None:
+        console.print(f"[green]wrote[/] {result.merged} (the tiles merged)")
+    if result.stats_path is not None:
+        console.print(f"statistics in {result.stats_path}")
+    if result.outside_masks:
+        console.print(f"{result.outside_masks:,} points outside the object masks left out")
+
+
+_STAGES = {"plan": "planning tiles (sampling views)", "views": "fusing views into tiles",
+           "tiles": "writing tiles", "merge": "merging tiles"}
+
+
+def _fuse_tiled_with_progress(workspace: Path, out: Path, options: "FusionOptions",
+                              tile_options: "TileOptions") -> "TiledResult":
+    """Tiled fusion with one progress bar per stage on a terminal (none when output is redirected)."""
+    from etmvs_cli.fusion.tiled import fuse_tiled
+
+    if not console.is_terminal:
+        return fuse_tiled(workspace, out, options, tile_options)
+    with progress_bar() as bar:
+        tasks: dict[str, int] = {}
+
+        def on_stage(stage: str, done: int, total: int) -> None:
+            if stage not in tasks:
+                tasks[stage] = bar.add_task(_STAGES[stage], total=total)
+            bar.update(tasks[stage], completed=done, total=total)
+
+        try:
+            return fuse_tiled(workspace, out, options, tile_options, progress=on_stage)
+        except BaseException:
+            bar.live.transient = True
             raise

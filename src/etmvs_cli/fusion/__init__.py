@@ -9,8 +9,9 @@ from etmvs_cli.fusion.fuse import (
     fuse_workspace,
 )
 from etmvs_cli.fusion.mesh import MeshOptions, MeshResult, mesh_from_ply, mesh_point_cloud
+from etmvs_cli.fusion.tiled import TiledResult, TileOptions, fuse_tiled
 
 __all__ = [
-    "FusedCloud", "FusionOptions", "FusionResult", "MeshOptions", "MeshResult", "ViewStats",
-    "fuse_cloud", "fuse_workspace", "mesh_from_ply", "mesh_point_cloud",
+    "FusedCloud", "FusionOptions", "FusionResult", "MeshOptions", "MeshResult", "TiledResult", "TileOptions",
+    "ViewStats", "fuse_cloud", "fuse_workspace", "fuse_tiled", "mesh_from_ply", "mesh_point_cloud",
 ]

@@ -28,6 +28,7 @@ from etmvs_cli.fusion.consistency import ConsistencyRule, average_depth
 from etmvs_cli.fusion.dynamic import DynamicCheck
 from etmvs_cli.fusion.normals import depth_map_normals, estimate_normals
 from etmvs_cli.fusion.pcd import FixedThresholdCheck
+from etmvs_cli.fusion.voxel import voxel_merge
 from etmvs_cli.fusion.workspace import FusionWorkspace
 from etmvs_cli.geometry.reprojection import (
     pixels_to_world,
@@ -41,7 +42,7 @@ from etmvs_cli.io.atomic import (
     remove_temporaries_of,
     write_text_atomic,
 )
-from etmvs_cli.io.ply import write_ply
+from etmvs_cli.io.clouds import check_cloud_path, write_cloud
 from etmvs_cli.run import ClusterOptions, ViewJob, intra_op_threads, map_views
 from etmvs_cli.weights.record import (
     WEIGHTS_RECORD,
@@ -135,6 +136,8 @@ class FusionOptions:
       the smooth, bright, not warm region at the top of the photo that the fused points leave
       empty): the halo of sky-coloured points along roof lines. The masks used are written to
       ``<stem>_sky/`` beside the cloud.
+    - ``voxel``: merge the fused points that share a cell of a grid with this edge (world
+      units) into one, their mean (:mod:`etmvs_cli.fusion.voxel`); 0 keeps every point.
     - ``workers``: reference views fused at the same time, each in its own thread with
       single-threaded tensor operations (0: one per PyTorch CPU thread, at most 4, on the CPU;
       one on CUDA); the result does not depend on it.
@@ -160,6 +163,7 @@ class FusionOptions:
     save_masks: bool = False
     masks: Path | None = None
     sky: bool = False
+    voxel: float = 0.0
     write_stats: bool = True
     workers: int = 0
     chunk_pairs: int = 1 << 18
@@ -219,6 +223,8 @@ class FusionOptions:
             raise InputError(f"--normals must be one of {', '.join(NORMALS)}, got {self.normals!r}")
         if self.chunk_pairs < 1 or self.cache_views < 1 or self.normal_neighbours < 3:
             raise InputError("chunk_pairs and cache_views must be positive, normal_neighbours at least 3")
+        if not np.isfinite(self.voxel) or self.voxel < 0:
+            raise InputError(f"--voxel must be 0 (keep every point) or a positive size, got {self.voxel}")
         if self.workers < 0:
             raise InputError(f"--workers must be 0 (automatic) or more, got {self.workers}")
         self.cluster.validate()
@@ -316,16 +322,17 @@ def fuse_workspace(
     progress: ProgressCallback | None = None,
     comments: Sequence[str] = (),
 ) -> FusionResult:
-    """Fuse a workspace into ``out_ply`` (binary PLY: x, y, z, normals, red, green, blue; with
-    ``comments`` in its header).
+    """Fuse a workspace into ``out_ply``: binary PLY (x, y, z, normals, red, green, blue; with
+    ``comments`` in its header), or LAS / LAZ where it is named so (:mod:`etmvs_cli.io.clouds`).
 
     Also writes ``<stem>.stats.json`` beside it (unless ``options.write_stats`` is off) and, with
     ``options.save_masks``, ``<stem>_masks/%08d_{photo,geo,final}.png``. Raises
     :class:`InputError` for bad input and :class:`EmptyResultError` when no point passes; in
-    both cases no PLY is written. ``progress(done, total, view_stats)`` is called after each view.
+    both cases no cloud is written. ``progress(done, total, view_stats)`` is called after each view.
     """
     options = (options or FusionOptions()).for_workspace(workspace)
     out_ply = Path(out_ply)
+    check_cloud_path(out_ply)
     started = time.perf_counter()
     mask_dir = mask_dir_for(out_ply) if options.save_masks else None
     stats_path = stats_path_for(out_ply) if options.write_stats else None
@@ -345,15 +352,20 @@ def fuse_workspace(
         on_sky = int((~below_sky).sum())
         keep = below_sky if keep is None else _within(keep, below_sky)
     points, colors, normals = cloud.points, cloud.colors, cloud.normals
+    viewpoints = cloud.viewpoints if options.normals == "open3d" else None
     if keep is not None:
         points, colors = points[keep], colors[keep]
         normals = None if normals is None else normals[keep]
+        viewpoints = None if viewpoints is None else viewpoints[keep]
+    if options.voxel > 0:
+        merged = voxel_merge(points, colors, normals, options.voxel)
+        points, colors, normals = merged.points, merged.colors, merged.normals
+        viewpoints = None if viewpoints is None else viewpoints[merged.first]
     fused_at = time.perf_counter()
     if options.normals == "open3d":
-        viewpoints = cloud.viewpoints if keep is None else cloud.viewpoints[keep]
         normals = estimate_normals(points, viewpoints, options.normal_neighbours)
     normals_at = time.perf_counter()
-    write_ply(out_ply, points, colors=colors, normals=normals, comments=comments)
+    write_cloud(out_ply, points, colors=colors, normals=normals, comments=comments)
     written_at = time.perf_counter()
     seconds = {"fusion": fused_at - started, "normals": normals_at - fused_at,
                "write": written_at - normals_at, "total": written_at - started}
@@ -363,6 +375,8 @@ def fuse_workspace(
             document.update(num_points=len(points), outside_masks=outside)
         if on_sky is not None:
             document.update(num_points=len(points), sky_points=on_sky)
+        if options.voxel > 0:
+            document.update(num_points=len(points), voxel=options.voxel)
         write_text_atomic(stats_path, json.dumps(document, indent=2) + "\n")
     _remove_stale_temporaries(out_ply, stats_path, mask_dir)  # those of a view worker killed in this run
     return FusionResult(ply_path=out_ply, stats_path=stats_path, mask_dir=mask_dir, views=cloud.views,
@@ -462,9 +476,9 @@ def _open_workspace(root: Path, options: FusionOptions) -> FusionWorkspace:
 
 
 def _fuse_timed(ws: FusionWorkspace, view: int, rule: ConsistencyRule, conf: float, options: FusionOptions,
-                mask_dir: Path | None) -> tuple[_ViewPoints, float]:
+                mask_dir: Path | None) -> tuple[ViewPoints, float]:
     started = time.perf_counter()
-    fused = _fuse_view(ws, view, rule, conf, options, mask_dir)
+    fused = fuse_view(ws, view, rule, conf, options, mask_dir)
     return fused, time.perf_counter() - started
 
 
@@ -481,7 +495,11 @@ def _concatenate(arrays: list[np.ndarray]) -> np.ndarray:
 
 
 @dataclass
-class _ViewPoints:
+class ViewPoints:
+    """One reference view's fused points: ``points`` (P, 3) float32 world, ``colors`` (P, 3)
+    uint8, ``normals`` (P, 3) float32 or None, ``centre`` (3,) its camera centre, ``stats``
+    the fields of :class:`ViewStats` but ``seconds``."""
+
     points: np.ndarray
     colors: np.ndarray
     normals: np.ndarray | None
@@ -489,8 +507,10 @@ class _ViewPoints:
     stats: dict
 
 
-def _fuse_view(ws: FusionWorkspace, view: int, rule: ConsistencyRule, conf_threshold: float,
-               options: FusionOptions, mask_dir: Path | None) -> _ViewPoints:
+def fuse_view(ws: FusionWorkspace, view: int, rule: ConsistencyRule, conf_threshold: float,
+               options: FusionOptions, mask_dir: Path | None) -> ViewPoints:
+    """Check one reference view against its sources and back-project the pixels that pass;
+    with ``mask_dir``, its photometric, geometric and final masks are written there."""
     device = ws.device
     depth = ws.depth(view)
     confidence = ws.confidence(view)
@@ -534,7 +554,7 @@ def _fuse_view(ws: FusionWorkspace, view: int, rule: ConsistencyRule, conf_thres
              "photometric": num_photometric / (width * height),
              "geometric": num_final / num_photometric if num_photometric else 0.0,
              "final": num_final / (width * height), "points": num_final}
-    return _ViewPoints(points=world, colors=colors, normals=normals, centre=centre, stats=stats)
+    return ViewPoints(points=world, colors=colors, normals=normals, centre=centre, stats=stats)
 
 
 @dataclass

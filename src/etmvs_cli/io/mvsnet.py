@@ -172,14 +172,20 @@ def write_pair(path: str | Path, entries: list[PairEntry]) -> None:
 _PFM_HEADER = re.compile(rb"^(PF|Pf)\s+(\d+)\s+(\d+)\s+([-+0-9.eE]+)\s", re.S)
 
 
-def read_pfm(path: str | Path) -> np.ndarray:
-    """Read a PFM file as float32, (H, W) for ``Pf`` or (H, W, 3) for ``PF``, top row first."""
+def read_pfm_shape(path: str | Path) -> tuple[int, int]:
+    """(height, width) of a PFM file, from its header alone."""
     path = Path(path)
     try:
-        data = path.read_bytes()
+        with open(path, "rb") as fh:
+            head = fh.read(256)
     except OSError as exc:
         raise InputError(f"cannot read PFM file ({exc.__class__.__name__})", path) from None
-    # The header is three whitespace-separated lines; find where the third one ends.
+    _, height, width, _, _ = _pfm_header(head, path)
+    return height, width
+
+
+def _pfm_header(data: bytes, path: Path) -> tuple[int, int, int, float, int]:
+    """(channels, height, width, scale, data offset) of the PFM file starting with ``data``."""
     header_end = 0
     for _ in range(3):
         header_end = data.find(b"\n", header_end) + 1
@@ -189,8 +195,18 @@ def read_pfm(path: str | Path) -> np.ndarray:
     if match is None:
         raise InputError("not a PFM file (bad header)", path)
     channels = 3 if match.group(1) == b"PF" else 1
-    width, height = int(match.group(2)), int(match.group(3))
-    scale = float(match.group(4))
+    return channels, int(match.group(3)), int(match.group(2)), float(match.group(4)), header_end
+
+
+def read_pfm(path: str | Path) -> np.ndarray:
+    """Read a PFM file as float32, (H, W) for ``Pf`` or (H, W, 3) for ``PF``, top row first."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise InputError(f"cannot read PFM file ({exc.__class__.__name__})", path) from None
+    # The header is three whitespace-separated lines
+    channels, height, width, scale, header_end = _pfm_header(data, path)
     dtype = np.dtype("<f4" if scale < 0 else ">f4")
     expected = width * height * channels * 4
     available = len(data) - header_end

@@ -41,14 +41,56 @@ def write_ply(
     if colors is not None:
         colors = np.asarray(colors, dtype=np.uint8).reshape(-1, 3)
         vertex["red"], vertex["green"], vertex["blue"] = colors.T
-    type_names = {"<f4": "float", "u1": "uchar"}
-    header = ["ply", "format binary_little_endian 1.0", *_comment_lines(comments), f"element vertex {len(points)}"]
-    header += [f"property {type_names[t]} {name}" for name, t in fields]
-    header += ["end_header", ""]
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as fh:
-            fh.write("\n".join(header).encode("ascii"))
+            fh.write(_vertex_header(len(points), fields, comments))
             fh.write(vertex.tobytes())
+
+
+def _vertex_header(count: int, fields: Sequence[tuple[str, str]], comments: Sequence[str]) -> bytes:
+    type_names = {"<f4": "float", "u1": "uchar"}
+    header = ["ply", "format binary_little_endian 1.0", *_comment_lines(comments), f"element vertex {count}"]
+    header += [f"property {type_names[t]} {name}" for name, t in fields]
+    return "\n".join([*header, "end_header", ""]).encode("ascii")
+
+
+def _binary_vertex_layout(path: Path) -> tuple[int, int, list[str]]:
+    """Where a binary little-endian PLY file written by :func:`write_ply` keeps its vertices:
+    (body offset, vertex count, the header's property lines)."""
+    with open(path, "rb") as fh:
+        head = fh.read(1 << 16)
+    end = head.find(b"end_header")
+    if not head.startswith(b"ply") or end < 0 or b"format binary_little_endian" not in head[:end]:
+        raise InputError("not a binary little-endian PLY file", path)
+    lines = head[:end].decode("ascii", errors="replace").splitlines()
+    counts = [int(line.split()[2]) for line in lines if line.startswith("element vertex")]
+    if len(counts) != 1 or any(line.startswith("element") and not line.startswith("element vertex") for line in lines):
+        raise InputError("PLY file has other elements than its vertices", path)
+    return head.index(b"\n", end) + 1, counts[0], [line for line in lines if line.startswith("property")]
+
+
+def concatenate_ply(parts: Sequence[str | Path], path: str | Path, comments: Sequence[str] = ()) -> int:
+    """Write the vertices of the binary PLY files ``parts`` (the same properties each, as
+    :func:`write_ply` writes them) one after the other into ``path``, atomically, streaming: the
+    points are never all in memory. Returns the number of vertices."""
+    layouts = [(Path(part), *_binary_vertex_layout(Path(part))) for part in parts]
+    if not layouts:
+        raise InputError("no PLY file to concatenate", path)
+    properties = layouts[0][3]
+    for part, _, _, own in layouts:
+        if own != properties:
+            raise InputError(f"PLY file has other properties than {layouts[0][0].name}", part)
+    total = sum(count for _, _, count, _ in layouts)
+    types = {"float": "<f4", "uchar": "u1"}
+    fields = [(line.split()[2], types[line.split()[1]]) for line in properties]
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as out:
+            out.write(_vertex_header(total, fields, comments))
+            for part, offset, _, _ in layouts:
+                with open(part, "rb") as source:
+                    source.seek(offset)
+                    shutil.copyfileobj(source, out, 1 << 22)
+    return total
 
 
 def _comment_lines(comments: Sequence[str]) -> list[str]:
