@@ -220,3 +220,13 @@ def test_laz_without_laspy_says_what_to_install(fixtures_dir, tmp_path, monkeypa
     result = run_cli("fuse", fixtures_dir / "fusion_dino", "--out", tmp_path / "cloud.laz", "--views", "0")
     assert_one_line_error(result, "etmvs[las]")
     assert not (tmp_path / "cloud.laz").exists()
+
+
+def test_a_mask_folder_without_a_view_s_mask_fails_as_without_tiles(fixtures_dir, tmp_path):
+    (tmp_path / "masks").mkdir()
+    cv2.imwrite(str(tmp_path / "masks" / "other.png"), np.full((240, 320), 255, np.uint8))
+    for extra in ([], ["--tile-points", 40_000]):
+        out = tmp_path / "cloud.ply"
+        result = run_cli("fuse", fixtures_dir / "fusion_dino", "--out", out, "--masks", tmp_path / "masks", *extra)
+        assert_one_line_error(result, "no mask named like a view", "masks")
+        assert not out.exists() and not tiles_dir_for(out).exists()

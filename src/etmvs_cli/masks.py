@@ -193,14 +193,30 @@ def carve(points: np.ndarray, views: Sequence[MaskedView], chunk: int = 1_000_00
     return kept
 
 
-def depth_mask_views(depth_dir: str | Path, mask_dir: str | Path | None = None) -> list[MaskedView]:
-    """The masks of a depth folder (the layout ``etmvs depth`` writes) ready for :func:`carve`.
+@dataclass(frozen=True)
+class MaskFile:
+    """A view's mask on disk, not yet read, with its camera: ``intrinsic`` (3, 3) and
+    ``extrinsic`` (4, 4) float64, and ``size`` (width, height), the depth map's."""
+
+    view: int
+    path: Path
+    intrinsic: np.ndarray
+    extrinsic: np.ndarray
+    size: tuple[int, int]
+
+    def load(self) -> MaskedView:
+        return MaskedView(self.intrinsic, self.extrinsic, load_mask(self.path, self.size))
+
+
+def depth_mask_files(depth_dir: str | Path, mask_dir: str | Path | None = None) -> list[MaskFile]:
+    """The masks of a depth folder (the layout ``etmvs depth`` writes), found and checked but not
+    read: for a caller that reads only those it needs (:func:`depth_mask_views` reads them all).
 
     ``mask_dir``: a folder of ``%08d.png`` masks at the depth maps' size; by default the depth
     folder's own ``masks/`` (written where the depth stage had masks). Views without a mask are
     left out; an empty list where there is none.
     """
-    from etmvs_cli.io.mvsnet import read_cam, read_pair, read_pfm
+    from etmvs_cli.io.mvsnet import read_cam, read_pair, read_pfm_shape
 
     depth_dir = Path(depth_dir)
     folder = Path(mask_dir) if mask_dir is not None else depth_dir / "masks"
@@ -208,17 +224,22 @@ def depth_mask_views(depth_dir: str | Path, mask_dir: str | Path | None = None) 
         raise InputError("no such mask folder", folder)
     if not folder.is_dir():
         return []
-    views = []
+    masks = []
     for entry in read_pair(depth_dir / "pair.txt"):
         path = folder / f"{entry.ref:08d}.png"
         if not path.is_file():
             continue
-        height, width = read_pfm(depth_dir / "depth_est" / f"{entry.ref:08d}.pfm").shape[:2]
+        height, width = read_pfm_shape(depth_dir / "depth_est" / f"{entry.ref:08d}.pfm")
         cam = read_cam(depth_dir / "cams" / f"{entry.ref:08d}_cam.txt", dtype=np.float64)
-        views.append(MaskedView(cam.intrinsic, cam.extrinsic, load_mask(path, (width, height))))
-    if mask_dir is not None and not views:
+        masks.append(MaskFile(entry.ref, path, cam.intrinsic, cam.extrinsic, (width, height)))
+    if mask_dir is not None and not masks:
         raise InputError("no mask named like a view of the depth folder (00000000.png, ...)", folder)
-    return views
+    return masks
+
+
+def depth_mask_views(depth_dir: str | Path, mask_dir: str | Path | None = None) -> list[MaskedView]:
+    """The masks of a depth folder ready for :func:`carve` (see :func:`depth_mask_files`)."""
+    return [mask.load() for mask in depth_mask_files(depth_dir, mask_dir)]
 
 
 def dark_background_mask(image: np.ndarray, threshold: int = 30, grow: int = 2) -> np.ndarray:

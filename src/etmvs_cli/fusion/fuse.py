@@ -336,7 +336,7 @@ def fuse_workspace(
     started = time.perf_counter()
     mask_dir = mask_dir_for(out_ply) if options.save_masks else None
     stats_path = stats_path_for(out_ply) if options.write_stats else None
-    _remove_stale_temporaries(out_ply, stats_path, mask_dir)
+    remove_stale_temporaries(out_ply, stats_path, mask_dir)
     cloud = fuse_cloud(workspace, options, progress=progress, mask_dir=mask_dir)
     if cloud.num_points == 0:
         raise EmptyResultError(explain_empty(cloud.views, options))
@@ -378,7 +378,7 @@ def fuse_workspace(
         if options.voxel > 0:
             document.update(num_points=len(points), voxel=options.voxel)
         write_text_atomic(stats_path, json.dumps(document, indent=2) + "\n")
-    _remove_stale_temporaries(out_ply, stats_path, mask_dir)  # those of a view worker killed in this run
+    remove_stale_temporaries(out_ply, stats_path, mask_dir)  # those of a view worker killed in this run
     return FusionResult(ply_path=out_ply, stats_path=stats_path, mask_dir=mask_dir, views=cloud.views,
                         points=points, colors=colors, normals=normals, seconds=seconds,
                         outside_masks=outside, sky_points=on_sky)
@@ -420,14 +420,15 @@ def _within(first: np.ndarray, second: np.ndarray) -> np.ndarray:
     return combined
 
 
-def _remove_stale_temporaries(out_ply: Path, stats_path: Path | None, mask_dir: Path | None) -> None:
+def remove_stale_temporaries(out: Path, stats_path: Path | None, *folders: Path | None) -> None:
     """Remove the hidden temporaries that killed writes of these outputs left behind: beside the
-    PLY and its statistics only their own, in the mask folder (which is the output's) all."""
-    for path in (out_ply, stats_path):
+    cloud and its statistics only their own, in the output's own ``folders`` (masks, tiles) all."""
+    for path in (out, stats_path):
         if path is not None:
             remove_temporaries_of(path)
-    if mask_dir is not None:
-        remove_temporaries(mask_dir)
+    for folder in folders:
+        if folder is not None:
+            remove_temporaries(folder)
 
 
 def fuse_cloud(

@@ -37,17 +37,25 @@ import torch
 
 from etmvs_cli.device import resolve_device
 from etmvs_cli.errors import EmptyResultError, InputError
-from etmvs_cli.fusion.fuse import FusionOptions, ViewStats, explain_empty, fuse_view, mask_dir_for, stats_path_for
+from etmvs_cli.fusion.fuse import (
+    FusionOptions,
+    ViewStats,
+    explain_empty,
+    fuse_view,
+    mask_dir_for,
+    remove_stale_temporaries,
+    stats_path_for,
+)
 from etmvs_cli.fusion.normals import estimate_normals
 from etmvs_cli.fusion.tiles import TilePlan, box_seen_by, plan_tiles
 from etmvs_cli.fusion.voxel import voxel_merge
 from etmvs_cli.fusion.workspace import FusionWorkspace
 from etmvs_cli.geometry.reprojection import pixels_to_world
-from etmvs_cli.io.atomic import atomic_path, remove_temporaries, write_text_atomic
+from etmvs_cli.io.atomic import atomic_path, write_text_atomic
 from etmvs_cli.io.clouds import check_cloud_path, write_cloud
 from etmvs_cli.io.las import LAS_SUFFIXES, LasFrame, las_appender
-from etmvs_cli.io.mvsnet import read_cam, read_pfm_shape
 from etmvs_cli.io.ply import concatenate_ply
+from etmvs_cli.masks import MaskFile, carve, depth_mask_files
 from etmvs_cli.run import ViewJob, intra_op_threads, map_views
 
 MERGES = ("auto", "always", "never")
@@ -130,7 +138,8 @@ def fuse_tiled(workspace: str | Path, out: str | Path, options: FusionOptions | 
     report = progress or (lambda stage, done, total: None)
     started = time.perf_counter()
     folder = tiles_dir_for(out)
-    remove_temporaries(folder)
+    mask_dir = mask_dir_for(out) if options.save_masks else None
+    remove_stale_temporaries(out, stats_path_for(out), folder, mask_dir)  # those of a killed run
     device = resolve_device(options.device)
     ws = FusionWorkspace(workspace, device, cache_size=options.cache_views)
     views = ws.views if options.views is None else list(options.views)
@@ -139,21 +148,21 @@ def fuse_tiled(workspace: str | Path, out: str | Path, options: FusionOptions | 
         raise InputError(f"view {unknown[0]} is not listed in pair.txt", ws.root / "pair.txt")
     if not views:
         raise InputError("no view to fuse (--views is empty)")
+    masks = depth_mask_files(workspace, options.masks)  # before any work: a bad mask folder ends the run here
     workers = options.view_workers(device)
     settings = _settings(options, tiles, views, out.suffix.lower())
 
     with intra_op_threads(1 if workers > 1 and device.type == "cpu" else torch.get_num_threads()):
         plan = _plan(workspace, folder, options, tiles, views, settings, workers, report)
         planned_at = time.perf_counter()
-        fused = _fuse_views(workspace, folder, options, plan, views, workers, report,
-                            mask_dir_for(out) if options.save_masks else None)
+        fused = _fuse_views(workspace, folder, options, plan, views, workers, report, mask_dir)
     fused_at = time.perf_counter()
     if sum(fused.counts) == 0:
         _remove_outputs(folder, out)
         raise EmptyResultError(explain_empty(fused.stats, options))
 
     frame = LasFrame.for_bounds(fused.lower, fused.upper) if out.suffix.lower() in LAS_SUFFIXES else None
-    tile_job = ViewJob(setup=partial(_TileWorker, workspace, options, plan, folder, out.suffix.lower(), frame),
+    tile_job = ViewJob(setup=partial(_TileWorker, options, folder, out.suffix.lower(), frame, masks, fused.centres),
                        work=_TileWorker.run, device="cpu", item_name="tile")
     items = [(tile, slices) for tile, slices in enumerate(fused.slices)]
     written = []
@@ -206,6 +215,8 @@ def fuse_tiled(workspace: str | Path, out: str | Path, options: FusionOptions | 
                     "seconds": {k: round(v, 4) for k, v in seconds.items()},
                     "views": [vars(v) | {"seconds": round(v.seconds, 4)} for v in fused.stats]}
         write_text_atomic(stats_path, json.dumps(document, indent=2) + "\n")
+    # those of a worker killed in this run (Ray started it again; its tiles were done again)
+    remove_stale_temporaries(out, stats_path, folder, mask_dir)
     return TiledResult(tiles_dir=folder, index_path=index_path, merged=out if merge else None,
                        tile_points=tile_points, views=fused.stats, stats_path=stats_path, outside_masks=outside,
                        seconds=seconds)
@@ -281,13 +292,14 @@ def _sample_view(ws: FusionWorkspace, view: int, conf: float, count: int) -> tup
 @dataclass
 class _FusedViews:
     """What the driver keeps of pass 2: per-view statistics, per-tile (view, start, count) row
-    ranges in view order, the points' bounds, and the points per view."""
+    ranges in view order, the points' bounds, the points and the camera centre per view."""
 
     stats: list[ViewStats]
     slices: list[list[tuple[int, int, int]]]
     lower: np.ndarray
     upper: np.ndarray
     counts: list[int]
+    centres: dict[int, list[float]]
 
 
 def _fuse_views(workspace: Path, folder: Path, options: FusionOptions, plan: TilePlan, views: list[int],
@@ -297,11 +309,12 @@ def _fuse_views(workspace: Path, folder: Path, options: FusionOptions, plan: Til
                                mask_dir=mask_dir),
                   device=options.device)
     fused = _FusedViews(stats=[], slices=[[] for _ in range(plan.num_tiles)], lower=np.full(3, np.inf),
-                        upper=np.full(3, -np.inf), counts=[])
+                        upper=np.full(3, -np.inf), counts=[], centres={})
     for done, record in enumerate(map_views(job, views, options.cluster, workers), start=1):
         stats = ViewStats(**record["stats"])
         fused.stats.append(stats)
         fused.counts.append(stats.points)
+        fused.centres[stats.view] = record["centre"]
         for tile, start, count in record["tiles"]:
             fused.slices[tile].append((stats.view, start, count))
         if stats.points:
@@ -341,6 +354,7 @@ def _fuse_view_into_tiles(ws: FusionWorkspace, view: int, options: FusionOptions
     ends = np.append(starts[1:], len(order))
     record = {"stats": fused.stats | {"seconds": time.perf_counter() - started},
               "tiles": [[int(t), int(s), int(e - s)] for t, s, e in zip(tiles, starts, ends)],
+              "centre": fused.centre.tolist(),  # what an untiled run orients open3d normals towards
               "lower": fused.points.min(axis=0).tolist() if len(order) else None,
               "upper": fused.points.max(axis=0).tolist() if len(order) else None}
     write_text_atomic(record_path, json.dumps(record) + "\n")
@@ -349,34 +363,26 @@ def _fuse_view_into_tiles(ws: FusionWorkspace, view: int, options: FusionOptions
 
 # --- pass 3: the tiles ----------------------------------------------------------------------------
 class _TileWorker:
-    """Gathers, carves, merges and writes tiles; opened once per worker."""
+    """Gathers, carves, merges and writes tiles; opened once per worker. Of the workspace's
+    masks (found once, by the driver) a tile reads only those of the views that can see it."""
 
-    def __init__(self, workspace: Path, options: FusionOptions, plan: TilePlan, folder: Path, suffix: str,
-                 frame: LasFrame | None):
-        self.workspace, self.options, self.plan, self.folder = workspace, options, plan, folder
-        self.suffix, self.frame = suffix, frame
-        self.ws = FusionWorkspace(workspace, torch.device("cpu"), cache_size=1)
-        self.mask_dir = self._mask_dir()
-
-    def _mask_dir(self) -> Path | None:
-        folder = Path(self.options.masks) if self.options.masks is not None else self.workspace / "masks"
-        if self.options.masks is not None and not folder.is_dir():
-            raise InputError("no such mask folder", folder)
-        return folder if folder.is_dir() else None
+    def __init__(self, options: FusionOptions, folder: Path, suffix: str, frame: LasFrame | None,
+                 masks: list[MaskFile], centres: dict[int, list[float]]):
+        self.options, self.folder, self.suffix, self.frame, self.masks = options, folder, suffix, frame, masks
+        self.centres = {view: np.asarray(centre, dtype=np.float32) for view, centre in centres.items()}
 
     def run(self, item: tuple[int, list[tuple[int, int, int]]]) -> dict:
         tile, slices = item
         name = f"tile_{tile:04d}{self.suffix}"
         record_path = self.folder / f"tile_{tile:04d}.json"
-        if record_path.is_file() and ((self.folder / name).is_file() or json.loads(record_path.read_text())["points"] == 0):
-            return json.loads(record_path.read_text())
+        if record_path.is_file():
+            record = json.loads(record_path.read_text())
+            if record["points"] == 0 or (self.folder / name).is_file():
+                return record
         points, colors, normals, sources = self._gather(slices)
         outside = None
-        masked = self._masked_views(points)
-        if masked is not None:
-            from etmvs_cli.masks import carve
-
-            keep = carve(points, masked)
+        if self.masks:
+            keep = carve(points, self._masked_views(points))
             outside = int((~keep).sum())
             points, colors, sources = points[keep], colors[keep], sources[keep]
             normals = None if normals is None else normals[keep]
@@ -384,8 +390,8 @@ class _TileWorker:
             merged = voxel_merge(points, colors, normals, self.options.voxel)
             points, colors, normals, sources = merged.points, merged.colors, merged.normals, sources[merged.first]
         if self.options.normals == "open3d":
-            centres = {view: self._centre(view) for view in np.unique(sources).tolist()}
-            viewpoints = np.stack([centres[v] for v in sources]) if len(points) else np.zeros((0, 3), np.float32)
+            viewpoints = (np.stack([self.centres[v] for v in sources.tolist()]) if len(points)
+                          else np.zeros((0, 3), np.float32))
             normals = estimate_normals(points, viewpoints, self.options.normal_neighbours)
         if len(points):
             write_cloud(self.folder / name, points, colors, normals, frame=self.frame)
@@ -407,29 +413,13 @@ class _TileWorker:
         sources = np.repeat([view for view, _, _ in slices], [count for _, _, count in slices]).astype(np.int64)
         return points, colors, (np.stack([rows["nx"], rows["ny"], rows["nz"]], axis=1) if normals else None), sources
 
-    def _masked_views(self, points: np.ndarray):
-        """The masked views that can see the tile's points (the others cannot leave one out);
-        None where the workspace has no masks."""
-        if self.mask_dir is None:
-            return None
-        from etmvs_cli.masks import MaskedView, load_mask
-
-        views = []
+    def _masked_views(self, points: np.ndarray) -> list:
+        """The masks of the views that can see the tile's points (the others cannot leave one out)."""
         if not len(points):
-            return views
+            return []
         lower, upper = points.min(axis=0).astype(np.float64), points.max(axis=0).astype(np.float64)
-        for view in self.ws.views:
-            path = self.mask_dir / f"{view:08d}.png"
-            if not path.is_file():
-                continue
-            cam = read_cam(self.ws.cam_path(view), dtype=np.float64)  # as the untiled carving reads them
-            height, width = read_pfm_shape(self.ws.depth_path(view))
-            if box_seen_by(lower, upper, cam.intrinsic, cam.extrinsic, height, width):
-                views.append(MaskedView(cam.intrinsic, cam.extrinsic, load_mask(path, (width, height))))
-        return views
-
-    def _centre(self, view: int) -> np.ndarray:
-        return np.linalg.inv(self.ws.camera(view).extrinsic.astype(np.float64))[:3, 3].astype(np.float32)
+        return [mask.load() for mask in self.masks
+                if box_seen_by(lower, upper, mask.intrinsic, mask.extrinsic, mask.size[1], mask.size[0])]
 
 
 def _merge(files: list[Path], out: Path, frame: LasFrame | None, normals: bool) -> None:

@@ -113,9 +113,7 @@ def plan_tiles(samples: np.ndarray, weights: np.ndarray, budget: float, voxel: f
         plan.above[node] = build(index[~lower], depth + 1)
         return node
 
-    root = build(np.arange(len(coords)), 0)
-    if root < 0:  # one tile: no internal node
-        plan.num_tiles = 1
+    build(np.arange(len(coords)), 0)
     return plan
 
 

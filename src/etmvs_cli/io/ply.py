@@ -81,8 +81,7 @@ def concatenate_ply(parts: Sequence[str | Path], path: str | Path, comments: Seq
         if own != properties:
             raise InputError(f"PLY file has other properties than {layouts[0][0].name}", part)
     total = sum(count for _, _, count, _ in layouts)
-    types = {"float": "<f4", "uchar": "u1"}
-    fields = [(line.split()[2], types[line.split()[1]]) for line in properties]
+    fields = [(line.split()[2], _PLY_TYPES[line.split()[1]]) for line in properties]
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as out:
             out.write(_vertex_header(total, fields, comments))
